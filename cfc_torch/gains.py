@@ -1,0 +1,202 @@
+"""Design gains of the controller (SPEC §3.3-3.5), with an optional population dimension.
+
+`Gains` holds the per-channel tensors ``c, a, gamma, sigma`` of shape ``(n,)`` or
+``(P, n)`` and the filter gain ``zeta`` of shape ``()`` or ``(P,)``. A leading ``P``
+runs P gain candidates side by side on the same noise (common random numbers).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import torch
+
+from ._errors import GainsError
+
+__all__ = ["Gains", "default_zeta_m"]
+
+_CHANNEL_FIELDS = ("c", "a", "gamma", "sigma")
+
+
+def default_zeta_m(zeta: torch.Tensor) -> torch.Tensor:
+    """ζ_m = 1.1 (ζ/1.5)² (SPEC §3.5, Levant's λ_1 = 1.5 L^½, λ_0 = 1.1 L)."""
+    return 1.1 * (zeta / 1.5) ** 2
+
+
+def _as_tensor(name: str, value: Any) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        t = value
+    else:
+        try:
+            t = torch.as_tensor(value, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise GainsError(
+                f"Gains.{name} = {value!r} is not numeric; pass a float, a list of floats or a tensor"
+            ) from exc
+    if not t.is_floating_point():
+        t = t.to(torch.float64)
+    return t
+
+
+@dataclass(frozen=True, kw_only=True)
+class Gains:
+    """Design gains, eqs. (25)-(27), (39)-(41), (53)-(55) and filter (13).
+
+    Attributes:
+        c: backstepping gains c_i (the tables' k_i, SPEC §8 E7), shape (n,) or (P, n).
+        a: fuzzy-term gains a_i, shape (n,) or (P, n).
+        gamma: adaptation rates γ_i, shape (n,) or (P, n).
+        sigma: σ-modification leakages σ_i, shape (n,) or (P, n).
+        zeta: filter gain ζ (the tables' h_i), shape () or (P,).
+        zeta_m: filter gain ζ_m, shape () or (P,); ``None`` means 1.1 (ζ/1.5)².
+
+    Scalars given for a per-channel field are broadcast to every channel by
+    :meth:`broadcast`; validation (finite, > 0) happens at construction.
+    """
+
+    c: torch.Tensor
+    a: torch.Tensor
+    gamma: torch.Tensor
+    sigma: torch.Tensor
+    zeta: torch.Tensor
+    zeta_m: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None:
+                continue
+            t = _as_tensor(f.name, value)
+            object.__setattr__(self, f.name, t)
+            with torch.no_grad():
+                if not bool(torch.isfinite(t).all()):
+                    raise GainsError(
+                        f"Gains.{f.name} = {t.tolist()} has non-finite entries; every gain must be a finite number"
+                    )
+                if not bool((t > 0).all()):
+                    raise GainsError(
+                        f"Gains.{f.name} = {t.tolist()} has entries <= 0; the laws need every gain > 0 "
+                        "(the theory, eqs. 65-66, asks c_i > 3/2 and a_i, γ_i, σ_i, ζ > 0)"
+                    )
+        for name in _CHANNEL_FIELDS:
+            if getattr(self, name).dim() > 2:
+                raise GainsError(
+                    f"Gains.{name} has shape {tuple(getattr(self, name).shape)}; expected (n,) or (P, n)"
+                )
+        for name in ("zeta", "zeta_m"):
+            t = getattr(self, name)
+            if t is not None and t.dim() > 1:
+                raise GainsError(f"Gains.{name} has shape {tuple(t.shape)}; expected () or (P,)")
+
+    # ------------------------------------------------------------------ shapes
+    @property
+    def population(self) -> int | None:
+        """P if any field carries a population dimension, else None."""
+        sizes = {getattr(self, n).shape[0] for n in _CHANNEL_FIELDS if getattr(self, n).dim() == 2}
+        sizes |= {t.shape[0] for t in (self.zeta, self.zeta_m) if t is not None and t.dim() == 1}
+        if len(sizes) > 1:
+            raise GainsError(f"Gains fields disagree on the population size P: {sorted(sizes)}; use one P for all")
+        return sizes.pop() if sizes else None
+
+    def broadcast(self, n: int, *, dtype: torch.dtype, device: torch.device | str) -> tuple[torch.Tensor, ...]:
+        """Return (c, a, gamma, sigma, zeta, zeta_m) as tensors of shape (P', n) and (P', 1).
+
+        P' is the population size or 1. Differentiable: the tensors keep their autograd graph.
+        """
+        p = self.population or 1
+        out = []
+        for name in _CHANNEL_FIELDS:
+            t = getattr(self, name).to(dtype=dtype, device=device)
+            if t.dim() == 2 or t.numel() > 1:
+                if t.shape[-1] != n:
+                    raise GainsError(
+                        f"Gains.{name} has {t.shape[-1]} channels, but the scenario has n = {n}; "
+                        f"give {n} values or a scalar"
+                    )
+            out.append(t.reshape(-1, t.shape[-1] if t.dim() else 1).expand(p, n))
+        zeta = self.zeta.to(dtype=dtype, device=device)
+        zeta_m = default_zeta_m(zeta) if self.zeta_m is None else self.zeta_m.to(dtype=dtype, device=device)
+        out.append(zeta.reshape(-1, 1).expand(p, 1))
+        out.append(zeta_m.reshape(-1, 1).expand(p, 1))
+        return tuple(out)
+
+    def select(self, index: int) -> Gains:
+        """The index-th candidate of a population, as Gains without a population dimension."""
+        if self.population is None:
+            raise GainsError("Gains.select needs a population dimension; these gains have none")
+        kw = {}
+        for f in fields(self):
+            t = getattr(self, f.name)
+            if t is None:
+                kw[f.name] = None
+            elif (f.name in _CHANNEL_FIELDS and t.dim() == 2) or (f.name in ("zeta", "zeta_m") and t.dim() == 1):
+                kw[f.name] = t[index]
+            else:
+                kw[f.name] = t
+        return Gains(**kw)
+
+    @staticmethod
+    def stack(candidates: list[Gains]) -> Gains:
+        """Stack candidates without population dimension into one population (P = len)."""
+        if not candidates:
+            raise GainsError("Gains.stack needs at least one candidate")
+        n = max(g.c.numel() for g in candidates)
+        kw: dict[str, Any] = {}
+        for name in _CHANNEL_FIELDS:
+            kw[name] = torch.stack([getattr(g, name).to(torch.float64).expand(n) for g in candidates])
+        kw["zeta"] = torch.stack([g.zeta.to(torch.float64).reshape(()) for g in candidates])
+        if all(g.zeta_m is None for g in candidates):
+            kw["zeta_m"] = None
+        else:
+            kw["zeta_m"] = torch.stack(
+                [
+                    (default_zeta_m(g.zeta) if g.zeta_m is None else g.zeta_m).to(torch.float64).reshape(())
+                    for g in candidates
+                ]
+            )
+        return Gains(**kw)
+
+    # ------------------------------------------------------------------ I/O
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python dict with keys c, a, gamma, sigma, zeta, zeta_m (zeta_m may be None)."""
+        return {
+            f.name: (None if getattr(self, f.name) is None else getattr(self, f.name).detach().cpu().tolist())
+            for f in fields(self)
+        }
+
+    def to_json(self, **kwargs: Any) -> str:
+        return json.dumps(self.to_dict(), **kwargs)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Gains:
+        missing = [k for k in ("c", "a", "gamma", "sigma", "zeta") if k not in data]
+        if missing:
+            raise GainsError(f"gains dict lacks keys {missing}; it needs c, a, gamma, sigma, zeta (zeta_m optional)")
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise GainsError(f"gains dict has unknown keys {unknown}; allowed: c, a, gamma, sigma, zeta, zeta_m")
+        return cls(**{k: data.get(k) for k in ("c", "a", "gamma", "sigma", "zeta", "zeta_m")})
+
+    @classmethod
+    def from_json(cls, text: str) -> Gains:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise GainsError(f"gains JSON does not parse: {exc}") from exc
+        if isinstance(data, dict) and "gains" in data and isinstance(data["gains"], dict):
+            data = data["gains"]  # a cfc-tune output file
+        if not isinstance(data, dict):
+            raise GainsError(f"gains JSON must be an object, got {type(data).__name__}")
+        return cls.from_dict(data)
+
+    @classmethod
+    def uniform(cls, n: int, *, c: float, a: float, gamma: float, sigma: float, zeta: float,
+                zeta_m: float | None = None) -> Gains:
+        """The same c, a, γ, σ on every one of n channels."""
+        for name, val in (("c", c), ("a", a), ("gamma", gamma), ("sigma", sigma)):
+            if not math.isfinite(float(val)):
+                raise GainsError(f"Gains.{name} = {val!r} is not finite")
+        return cls(c=[c] * n, a=[a] * n, gamma=[gamma] * n, sigma=[sigma] * n, zeta=zeta, zeta_m=zeta_m)

@@ -1,0 +1,250 @@
+"""`simulate`: the closed loop of SPEC §4, batched over paths and gain candidates."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+
+import torch
+import torch.utils.checkpoint
+
+from ._errors import NoiseError, ScenarioError
+from ._step import SIG_COLUMNS, LoopState, Record, StepConfig, step
+from .gains import Gains
+from .noise import BLOCK, NoiseStream
+from .result import Result
+from .scenario import Scenario
+
+__all__ = ["simulate", "ScenarioWarning"]
+
+
+class ScenarioWarning(UserWarning):
+    """Raised (as a warning) when an infeasible scenario is simulated on purpose."""
+
+
+def _signals(sc: Scenario, steps: int, dt: float, dtype: torch.dtype, device) -> torch.Tensor:
+    """Signal rows for k = 0..steps, shape (steps+1, cols); evaluated once, in float64."""
+    t = torch.arange(steps + 1, dtype=torch.float64) * dt
+    w_int = torch.ones(steps + 1, 1, dtype=torch.float64)
+    w_int[-1] = 0.0  # left Riemann sums over [0, T): the last index carries no weight
+    w_late = (torch.arange(steps + 1) >= steps // 2).to(torch.float64)[:, None]
+    rows = torch.cat(
+        [t[:, None], sc.reference.value(t), sc.reference.rate(t), sc.kb.value(t), sc.kb.rate(t),
+         sc.kc.value(t), w_int, w_late],
+        dim=1,
+    )
+    assert rows.shape[1] == SIG_COLUMNS(sc.n)["w_late"].stop  # internal layout, not user input
+    return rows.to(dtype=dtype, device=device)
+
+
+def _initial_state(sc: Scenario, P: int, M: int, dtype, device) -> LoopState:
+    n = sc.n
+    ini = sc.initial
+
+    def rep(v: torch.Tensor) -> torch.Tensor:
+        return v.to(dtype=dtype, device=device).expand(P, M, v.shape[0]).clone()
+
+    zeros = torch.zeros(P, M, dtype=dtype, device=device)
+    inf = torch.full((P, M), math.inf, dtype=dtype, device=device)
+    false = torch.zeros(P, M, dtype=torch.bool, device=device)
+    zn = torch.zeros(P, M, n, dtype=dtype, device=device)
+    return LoopState(
+        x=rep(ini.x), w=rep(ini.w), z2=rep(ini.zeta2), r=rep(ini.r), theta=rep(ini.theta),
+        failed=false, t_failed=inf, violated=false.clone(), t_violated=inf.clone(),
+        int_e2=zeros, int_e2_late=zeros.clone(), int_u2=zeros.clone(), int_v2=zeros.clone(),
+        barrier_x=zeros.clone(), barrier_xi=zeros.clone(), max_abs_e=zeros.clone(), max_abs_u=zeros.clone(),
+        max_abs_v=zeros.clone(), log_survival=zeros.clone(), peak_x=zn, peak_xi=zn.clone(),
+        min_margin_x=torch.full_like(zn, math.inf), min_margin_xi=torch.full_like(zn, math.inf),
+    )
+
+
+def _segment(state: LoopState, sig: torch.Tensor, eps: torch.Tensor, gains, cfg: StepConfig,
+             record_mask: list[bool], step_fn: Callable) -> tuple[LoopState, list]:
+    recs = []
+    for j in range(sig.shape[0]):
+        state, rec = step_fn(state, sig[j], eps[j], gains, cfg)
+        if record_mask[j]:
+            recs.append(rec)
+    return state, recs
+
+
+def simulate(
+    scenario: Scenario,
+    gains: Gains,
+    *,
+    t_final: float | None = None,
+    dt: float | None = None,
+    noise: torch.Tensor | None = None,
+    n_paths: int | None = None,
+    seed: int | None = None,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+    record_every: int | None = 1,
+    barrier_onset: float = 0.8,
+    state_limit: float = 1e6,
+    brownian_bridge: bool = False,
+    checkpoint_every: int | None = None,
+    compile: bool = False,
+) -> Result:
+    """Simulate the stochastic closed loop with the reference scheme of SPEC §4.
+
+    Args:
+        scenario: plant, bounds, dead zone, reference, initial state, filter and options.
+        gains: design gains; a leading population dimension P runs P candidates on the same noise.
+        t_final, dt: horizon and step in seconds (default: the scenario's). t_final/dt must be
+            an integer number of steps.
+        noise: ε of shape (steps, paths, r), standard normal; ΔW_k = sqrt(dt) ε_k. Its dtype and
+            device set the simulation's unless ``dtype``/``device`` are given.
+        n_paths, seed: without ``noise``, draw ε reproducibly (cfc_torch.noise.make_noise).
+        dtype: torch.float64 (checks) or torch.float32 (speed). Default float64.
+        record_every: record every m-th row of the trajectory (plus the last); None records
+            none and keeps only per-path summaries (for large Monte Carlo runs).
+        barrier_onset: q0 of the barrier integrals ∫ relu(|x|/kc - q0)² dt (for tuning costs).
+        state_limit: a state beyond this magnitude counts as a failure (keeps overflow out).
+        brownian_bridge: also estimate crossings between grid points (Result.bridge_crossing).
+        checkpoint_every: if set, wrap segments of this many steps in activation checkpointing
+            (memory O(steps/segment) for gradients, at about one extra forward).
+        compile: fuse the step with torch.compile (falls back to eager, saying so in
+            Result.engine, where no compiler works).
+
+    Returns:
+        Result (see its docstring for the shapes). Gradients flow from every float output to
+        every gain tensor that requires grad.
+
+    Raises:
+        GainsError, ScenarioError, NoiseError, InfeasibleScenarioError (all ValueError).
+    """
+    sc = scenario
+    if not isinstance(sc, Scenario):
+        raise ScenarioError(f"scenario is a {type(sc).__name__}; pass a cfc_torch.Scenario (see cfc_torch.presets)")
+    if not isinstance(gains, Gains):
+        raise ScenarioError(f"gains is a {type(gains).__name__}; pass cfc_torch.Gains (e.g. scenario.paper_gains)")
+    t_final = sc.t_final if t_final is None else t_final
+    dt = sc.dt if dt is None else dt
+    for name, val in (("t_final", t_final), ("dt", dt)):
+        if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+            raise ScenarioError(f"{name} = {val!r}; it must be a finite number of seconds > 0")
+    steps = round(t_final / dt)
+    if steps < 1 or abs(steps * dt - t_final) > 1e-9 * max(1.0, t_final):
+        raise ScenarioError(f"t_final = {t_final} is not a whole number of steps dt = {dt}; pick t_final = k * dt")
+    if record_every is not None and (not isinstance(record_every, int) or record_every < 1):
+        raise ScenarioError(f"record_every = {record_every!r}; give an int >= 1, or None to record no trajectory")
+    if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
+        raise ScenarioError(f"checkpoint_every = {checkpoint_every!r}; give an int >= 1 (e.g. 200) or None")
+
+    reasons = sc.require_feasible(t_final)
+    for msg in reasons:
+        warnings.warn(f"{sc.name}: {msg}", ScenarioWarning, stacklevel=2)
+
+    # Noise: given, or drawn from a seed (explicit randomness, nothing seeded globally).
+    if noise is not None:
+        if not isinstance(noise, torch.Tensor) or noise.dim() != 3:
+            shape = tuple(noise.shape) if isinstance(noise, torch.Tensor) else type(noise).__name__
+            raise NoiseError(f"noise has shape {shape}; expected (steps, paths, r) = ({steps}, paths, {sc.plant.r})")
+        if noise.shape[0] != steps or noise.shape[2] != sc.plant.r:
+            raise NoiseError(
+                f"noise has shape {tuple(noise.shape)}; expected ({steps}, paths, {sc.plant.r}) for t_final = {t_final}, "
+                f"dt = {dt} and r = {sc.plant.r}"
+            )
+        if not noise.is_floating_point():
+            raise NoiseError(f"noise has dtype {noise.dtype}; pass standard normal floats")
+        if dtype is not None and noise.dtype != dtype:
+            raise NoiseError(f"noise has dtype {noise.dtype} but dtype = {dtype}; cast the noise or drop dtype")
+        dtype = noise.dtype
+        device = noise.device if device is None else torch.device(device)
+        if noise.device != device:
+            raise NoiseError(f"noise is on {noise.device} but device = {device}; move the noise or drop device")
+        M = noise.shape[1]
+        if n_paths is not None and n_paths != M:
+            raise NoiseError(f"n_paths = {n_paths} but noise has {M} paths; drop n_paths or match it")
+        stream = None
+    else:
+        if n_paths is None or seed is None:
+            raise NoiseError("without noise=..., pass both n_paths and seed (randomness is explicit)")
+        dtype = torch.float64 if dtype is None else dtype
+        device = torch.device("cpu") if device is None else torch.device(device)
+        M = n_paths
+        stream = NoiseStream(M, sc.plant.r, seed, dtype=dtype, device=device)
+    if dtype not in (torch.float32, torch.float64):
+        raise ScenarioError(f"dtype = {dtype}; use torch.float64 or torch.float32")
+
+    P = gains.population
+    g = tuple(t.unsqueeze(1) for t in gains.broadcast(sc.n, dtype=dtype, device=device))  # (P,1,n), (P,1,1)
+    Pn = 1 if P is None else P
+    cfg = StepConfig(scenario=sc, dt=float(dt), barrier_onset=float(barrier_onset), state_limit=float(state_limit),
+                     brownian_bridge=bool(brownian_bridge))
+    sig = _signals(sc, steps, dt, dtype, device)
+    state = _initial_state(sc, Pn, M, dtype, device)
+
+    step_fn, engine = step, "eager"
+    if compile:
+        from ._compiled import compiled_step
+
+        step_fn, engine = compiled_step(cfg)
+
+    rec_rows: list[int] = []
+    recs: list = []
+    seg = checkpoint_every or BLOCK
+    k = 0
+    while k < steps:
+        k1 = min(steps, k + seg)
+        eps = noise[k:k1] if stream is None else stream.take(k1 - k)
+        mask = [record_every is not None and (j % record_every == 0) for j in range(k, k1)]
+        rec_rows += [j for j in range(k, k1) if mask[j - k]]
+        if checkpoint_every is not None and torch.is_grad_enabled():
+            state, seg_recs = _checkpointed(state, sig[k:k1], eps, g, cfg, mask, step_fn)
+        else:
+            state, seg_recs = _segment(state, sig[k:k1], eps, g, cfg, mask, step_fn)
+        recs += seg_recs
+        k = k1
+    # Final index: evaluate the controller at s_steps (for v, u, ξ and the checks), no update.
+    state, last = step(state, sig[steps], None, g, cfg, final=True)
+    if record_every is not None:
+        recs.append(last)
+        rec_rows.append(steps)
+
+    def out(tensor: torch.Tensor) -> torch.Tensor:
+        return tensor if P is not None else tensor.squeeze(0)
+
+    traj = {}
+    for name in ("x", "xi", "r", "theta", "w", "v", "u"):
+        if record_every is None:
+            traj[name] = None
+        else:
+            stacked = torch.stack([getattr(rr, name) for rr in recs], dim=0)
+            traj[name] = stacked if P is not None else stacked.squeeze(1)
+    bridge = None
+    if brownian_bridge:
+        bridge = out(-torch.expm1(state.log_survival))
+    return Result(
+        t=(torch.tensor(rec_rows, dtype=torch.float64) * dt).to(dtype=dtype, device=device) if record_every else None,
+        **traj,
+        failed=out(state.failed), t_failed=out(state.t_failed), violated=out(state.violated),
+        t_violated=out(state.t_violated), int_e2=out(state.int_e2), int_e2_late=out(state.int_e2_late),
+        int_u2=out(state.int_u2), int_v2=out(state.int_v2), barrier_x=out(state.barrier_x),
+        barrier_xi=out(state.barrier_xi), max_abs_e=out(state.max_abs_e), max_abs_u=out(state.max_abs_u),
+        max_abs_v=out(state.max_abs_v), peak_x=out(state.peak_x), peak_xi=out(state.peak_xi),
+        min_margin_x=out(state.min_margin_x), min_margin_xi=out(state.min_margin_xi), bridge_crossing=bridge,
+        t_final=float(steps * dt), dt=float(dt), steps=steps, warnings=tuple(reasons), engine=engine,
+        final_state=state,
+    )
+
+
+def _checkpointed(state, sig, eps, gains, cfg, mask, step_fn):
+    """One segment under activation checkpointing (recomputed in backward)."""
+    n_state = len(state)
+
+    def run(*flat):
+        st = LoopState(*flat[:n_state])
+        g = tuple(flat[n_state:])
+        st, recs = _segment(st, sig, eps, g, cfg, mask, step_fn)
+        flat_recs = [t for rr in recs for t in rr]
+        return (*st, *flat_recs)
+
+    outs = torch.utils.checkpoint.checkpoint(run, *state, *gains, use_reentrant=False, preserve_rng_state=False)
+    st = LoopState(*outs[:n_state])
+    rest = outs[n_state:]
+    width = len(Record._fields)
+    recs = [Record(*rest[i : i + width]) for i in range(0, len(rest), width)]
+    return st, recs
