@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -34,7 +35,7 @@ class DeadZone:
         )
         for name, ok, want in checks:
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or value != value or not ok:
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or not ok:
                 raise ScenarioError(f"DeadZone.{name} = {value!r}; eq. (2) needs {name} {want} (a finite float)")
 
     def __call__(self, v: torch.Tensor) -> torch.Tensor:

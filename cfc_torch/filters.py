@@ -69,11 +69,13 @@ class ImplicitLevantFilter(CommandFilter):
         otherwise:      q = (-a + sqrt(a² + 4(|b| - h² ζ_m)))/2,
                         w' = α - sign(b) q²,      ζ_2' = ζ_2 + sign(b) h ζ_m
     No singular derivative and less chattering. The derivative estimate fed to the laws is
-    the explicit ζ_{i,1} at the current state, as in the reference scheme.
+    ζ_{i,2}: in the sliding phase backward Euler gives w_{k+1} = α_k and ζ_2' = (w_{k+1} - w_k)/h,
+    the scheme's own derivative of w. (The explicit ζ_{i,1} = -ζ|w - α|^(1/2) sign + ζ_2 is biased
+    here: w lags α by one step, so it adds ζ (h |α̇|)^(1/2), about 0.6 at ζ = 20, h = 1e-3.)
     """
 
     def derivative(self, w, z2, alpha_prev, zeta, zeta_m):
-        return -zeta * signed_sqrt(w - alpha_prev) + z2
+        return z2.expand(torch.broadcast_shapes(w.shape, z2.shape, alpha_prev.shape))
 
     def update(self, w, z2, alpha_prev, wdot, zeta, zeta_m, dt):
         h = dt

@@ -11,6 +11,8 @@ import torch.utils.checkpoint
 
 from ._errors import NoiseError, ScenarioError
 from ._step import SIG_COLUMNS, LoopState, Record, StepConfig, step
+from ._adjoint import rollout_with_adjoint
+from ._engine import eager_twin, get_engine, join, split
 from .gains import Gains
 from .noise import BLOCK, NoiseStream
 from .result import Result
@@ -177,27 +179,53 @@ def simulate(
     sig = _signals(sc, steps, dt, dtype, device)
     state = _initial_state(sc, Pn, M, dtype, device)
 
-    step_fn, engine = step, "eager"
+    need_grad = torch.is_grad_enabled() and any(t.requires_grad for t in g)
+    engine_name = "eager"
+    eng = None
     if compile:
-        from ._compiled import compiled_step
-
-        step_fn, engine = compiled_step(cfg)
+        eng, engine_name = _compiled_engine(cfg, state, sig, noise, stream, g, need_grad, M)
 
     rec_rows: list[int] = []
     recs: list = []
-    seg = checkpoint_every or BLOCK
-    k = 0
-    while k < steps:
-        k1 = min(steps, k + seg)
-        eps = noise[k:k1] if stream is None else stream.take(k1 - k)
-        mask = [record_every is not None and (j % record_every == 0) for j in range(k, k1)]
-        rec_rows += [j for j in range(k, k1) if mask[j - k]]
-        if checkpoint_every is not None and torch.is_grad_enabled():
-            state, seg_recs = _checkpointed(state, sig[k:k1], eps, g, cfg, mask, step_fn)
-        else:
-            state, seg_recs = _segment(state, sig[k:k1], eps, g, cfg, mask, step_fn)
-        recs += seg_recs
-        k = k1
+    if eng is not None and need_grad and record_every is None:
+        # Fast gradient: fused forward without a graph, fused per-step VJPs backward.
+        eps_all = noise if stream is None else stream.take(steps)
+        state = rollout_with_adjoint(eng, state, sig[:steps], eps_all, g, segment=checkpoint_every or 100)
+        engine_name += " + adjoint"
+    elif eng is not None and need_grad:
+        # Recording trajectories with gradients: autograd through the eager step.
+        engine_name = "eager (compiled path has no gradient with recorded trajectories; use record_every=None)"
+        eng = None
+    if eng is not None and not (need_grad and record_every is None):
+        fl, bl = split(state)
+        k = 0
+        with torch.no_grad():
+            while k < steps:
+                k1 = min(steps, k + BLOCK)
+                eps = noise[k:k1] if stream is None else stream.take(k1 - k)
+                for j in range(k, k1):
+                    if record_every is not None and j % record_every == 0:
+                        (fl, bl), rec = eng.forward_record(fl, bl, sig[j], eps[j - k], g)
+                        recs.append(Record(*rec))
+                        rec_rows.append(j)
+                    else:
+                        fl, bl = eng.forward(fl, bl, sig[j], eps[j - k], g)
+                k = k1
+        state = join(fl, bl)
+    elif eng is None:
+        seg = checkpoint_every or BLOCK
+        k = 0
+        while k < steps:
+            k1 = min(steps, k + seg)
+            eps = noise[k:k1] if stream is None else stream.take(k1 - k)
+            mask = [record_every is not None and (j % record_every == 0) for j in range(k, k1)]
+            rec_rows += [j for j in range(k, k1) if mask[j - k]]
+            if checkpoint_every is not None and need_grad:
+                state, seg_recs = _checkpointed(state, sig[k:k1], eps, g, cfg, mask, step)
+            else:
+                state, seg_recs = _segment(state, sig[k:k1], eps, g, cfg, mask, step)
+            recs += seg_recs
+            k = k1
     # Final index: evaluate the controller at s_steps (for v, u, ξ and the checks), no update.
     state, last = step(state, sig[steps], None, g, cfg, final=True)
     if record_every is not None:
@@ -226,7 +254,7 @@ def simulate(
         barrier_xi=out(state.barrier_xi), max_abs_e=out(state.max_abs_e), max_abs_u=out(state.max_abs_u),
         max_abs_v=out(state.max_abs_v), peak_x=out(state.peak_x), peak_xi=out(state.peak_xi),
         min_margin_x=out(state.min_margin_x), min_margin_xi=out(state.min_margin_xi), bridge_crossing=bridge,
-        t_final=float(steps * dt), dt=float(dt), steps=steps, warnings=tuple(reasons), engine=engine,
+        t_final=float(steps * dt), dt=float(dt), steps=steps, warnings=tuple(reasons), engine=engine_name,
         final_state=state,
     )
 
@@ -248,3 +276,21 @@ def _checkpointed(state, sig, eps, gains, cfg, mask, step_fn):
     width = len(Record._fields)
     recs = [Record(*rest[i : i + width]) for i in range(0, len(rest), width)]
     return st, recs
+
+
+def _compiled_engine(cfg, state, sig, noise, stream, g, need_grad, M):
+    """The compiled engine, probed once on the first step; eager (saying why) if compiling fails."""
+    eng = get_engine(cfg, True)
+    if eng.name != "compiled":
+        return eng, eng.name
+    fl, bl = split(state)
+    eps0 = torch.zeros(M, cfg.scenario.plant.r, dtype=sig.dtype, device=sig.device)
+    try:
+        with torch.no_grad():
+            out = eng.forward(fl, bl, sig[0], eps0, g)
+            if need_grad:
+                eng.vjp(fl, bl, sig[0], eps0, g, out[0], tuple(torch.zeros_like(t) for t in g))
+    except Exception as exc:  # any compiler failure: fall back, and say so in Result.engine
+        msg = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+        return eager_twin(eng), f"eager (compile failed: {msg})"
+    return eng, "compiled"
