@@ -1,6 +1,6 @@
 """Reverse-mode rollout with fused per-step vector-Jacobian products (the fast gradient).
 
-Forward: run the compiled step without an autograd graph, keeping the state every
+Forward: run the compiled step without an autograd graph, keeping the packed state every
 `segment` steps. Backward: for each segment, from the last to the first, recompute its
 states from the stored one (no graph), then walk back through it calling the compiled
 `vjp` of the step. Memory is O(steps/segment + segment) states; time is about two forwards
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-from ._engine import Engine, join, split
+from ._engine import Engine, pack_gains, pack_state, unpack_state
 from ._step import LoopState
 
 __all__ = ["rollout_with_adjoint"]
@@ -20,48 +20,44 @@ __all__ = ["rollout_with_adjoint"]
 
 class _Rollout(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, engine: Engine, bl0, sig, eps, segment: int, n_float: int, *inputs):
-        fl0 = tuple(inputs[:n_float])
-        g = tuple(inputs[n_float:])
+    def forward(ctx, engine: Engine, Bm0, sig, eps, segment: int, S0, G):
         steps = sig.shape[0]
         checkpoints = []
-        fl, bl = fl0, bl0
+        S, Bm = S0, Bm0
         with torch.no_grad():
             for k in range(steps):
                 if k % segment == 0:
-                    checkpoints.append((fl, bl))
-                fl, bl = engine.forward(fl, bl, sig[k], eps[k], g)
+                    checkpoints.append((S, Bm))
+                S, Bm = engine.forward(S, Bm, sig[k], eps[k], G)
         ctx.engine, ctx.sig, ctx.eps, ctx.segment = engine, sig, eps, segment
         ctx.checkpoints = checkpoints
-        ctx.n_float = n_float
-        ctx.save_for_backward(*g)
-        ctx.mark_non_differentiable(*bl)
-        return (*fl, *bl)
+        ctx.save_for_backward(G)
+        ctx.mark_non_differentiable(Bm)
+        return S, Bm
 
     @staticmethod
-    def backward(ctx, *grads):
+    def backward(ctx, grad_S, grad_Bm):
         engine, sig, eps, segment = ctx.engine, ctx.sig, ctx.eps, ctx.segment
-        g = ctx.saved_tensors
-        n_float = ctx.n_float
-        cot = tuple(torch.zeros_like(t) if gr is None else gr.contiguous()
-                    for gr, t in zip(grads[:n_float], ctx.checkpoints[0][0], strict=True))
-        gacc = tuple(torch.zeros_like(t) for t in g)
+        (G,) = ctx.saved_tensors
+        S0 = ctx.checkpoints[0][0]
+        cot = torch.zeros_like(S0) if grad_S is None else grad_S.contiguous()
+        acc = torch.zeros_like(G)
         steps = sig.shape[0]
         with torch.no_grad():
             for s in reversed(range(len(ctx.checkpoints))):
                 k0 = s * segment
                 k1 = min(steps, k0 + segment)
-                fl, bl = ctx.checkpoints[s]
+                S, Bm = ctx.checkpoints[s]
                 states = []
                 for k in range(k0, k1):
-                    states.append((fl, bl))
+                    states.append((S, Bm))
                     if k + 1 < k1:
-                        fl, bl = engine.forward(fl, bl, sig[k], eps[k], g)
+                        S, Bm = engine.forward(S, Bm, sig[k], eps[k], G)
                 for k in reversed(range(k0, k1)):
-                    fl_k, bl_k = states[k - k0]
-                    cot, gacc = engine.vjp(fl_k, bl_k, sig[k], eps[k], g, cot, gacc)
+                    S_k, Bm_k = states[k - k0]
+                    cot, acc = engine.vjp(S_k, Bm_k, sig[k], eps[k], G, cot, acc)
         ctx.checkpoints = None
-        return (None, None, None, None, None, None, *cot, *gacc)
+        return None, None, None, None, None, cot, acc
 
 
 def rollout_with_adjoint(engine: Engine, state: LoopState, sig: torch.Tensor, eps: torch.Tensor,
@@ -70,8 +66,10 @@ def rollout_with_adjoint(engine: Engine, state: LoopState, sig: torch.Tensor, ep
 
     Args:
         sig: (steps, cols) signal rows.  eps: (steps, paths, r) noise.
+        gains: (c, a, gamma, sigma) (n, P, 1), (zeta, zeta_m) (P, 1).
         segment: steps between stored states (memory/time trade-off).
     """
-    fl, bl = split(state)
-    out = _Rollout.apply(engine, bl, sig, eps, segment, len(fl), *fl, *gains)
-    return join(tuple(out[: len(fl)]), tuple(out[len(fl):]))
+    S0, Bm0 = pack_state(state)
+    G = pack_gains(gains).contiguous()
+    S, Bm = _Rollout.apply(engine, Bm0, sig, eps, segment, S0.contiguous(), G)
+    return unpack_state(S, Bm, state.x.shape[0])

@@ -1,13 +1,15 @@
 """Step engines: the same `step`, run eagerly or fused by torch.compile.
 
-The fast path (issue 4) compiles two pure functions of tensors, with no autograd graph:
-- `forward(state, sig, eps, gains)` -> next state (and optionally the record), and
-- `vjp(state, sig, eps, gains, cot_state, cot_gains_acc)` -> cotangents of the state and the
-  running sum of the gains' cotangents: the step's vector-Jacobian product (torch.func.vjp),
-  recomputing the step inside the fused kernel.
-`_adjoint.py` chains them into a reverse-mode rollout. Per-call overhead of an inference-mode
-compiled function is ~0.1 ms, against ~1 ms for an autograd-recording compiled call, which
-is why the gradient does not simply record through the compiled step.
+The fast path (issue 4) compiles pure functions of a few packed tensors, with no autograd
+graph:
+- `forward(S, Bm, sig, eps, G)` -> next (S, Bm), where S (D, P, M) packs every float field
+  of the loop state channels-first, Bm (2, P, M) the failed/violated flags and G (4n+2, P, 1)
+  the gains; `forward_record` also returns the record of the step;
+- `vjp(S, Bm, sig, eps, G, cot_S, acc_G)` -> (cotangent of S, acc_G + cotangent of G): the
+  step's vector-Jacobian product (torch.func.vjp), recomputing the step inside the kernel.
+`_adjoint.py` chains them into a reverse-mode rollout. Packing matters: the per-call cost of
+a compiled function grows with its number of tensor arguments and outputs (guards, output
+allocation), and at a few hundred paths that cost, not arithmetic, sets the speed.
 
 Compiled functions are cached per (scenario, dt, options) so repeated simulate calls with
 the same scenario reuse them (torch.compile guards on the config object's identity).
@@ -24,23 +26,47 @@ import torch
 
 from ._step import LoopState, Record, StepConfig, step
 
-__all__ = ["Engine", "get_engine", "FLOAT_FIELDS", "BOOL_FIELDS"]
+__all__ = ["Engine", "get_engine", "eager_twin", "pack_state", "unpack_state", "pack_gains", "unpack_gains"]
 
-FLOAT_FIELDS = tuple(f for f in LoopState._fields if f not in ("failed", "violated"))
 BOOL_FIELDS = ("failed", "violated")
+FLOAT_FIELDS = tuple(f for f in LoopState._fields if f not in BOOL_FIELDS)
 
 
-def split(state: LoopState) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
-    return tuple(getattr(state, f) for f in FLOAT_FIELDS), tuple(getattr(state, f) for f in BOOL_FIELDS)
+def _widths(n: int) -> dict[str, int]:
+    """Rows of each float field in the packed state (channels-first fields have n or n-1)."""
+    width = {"x": n, "w": n - 1, "z2": n - 1, "r": n, "theta": n,
+             "peak_x": n, "peak_xi": n, "min_margin_x": n, "min_margin_xi": n}
+    return {f: width.get(f, 1) for f in FLOAT_FIELDS}
 
 
-def join(fl: tuple[torch.Tensor, ...], bl: tuple[torch.Tensor, ...]) -> LoopState:
-    return LoopState(**dict(zip(FLOAT_FIELDS, fl, strict=True)), **dict(zip(BOOL_FIELDS, bl, strict=True)))
+def pack_state(state: LoopState) -> tuple[torch.Tensor, torch.Tensor]:
+    """LoopState -> (S (D, P, M) float, Bm (2, P, M) bool)."""
+    S = torch.cat([t if t.dim() == 3 else t[None] for t in (getattr(state, f) for f in FLOAT_FIELDS)], dim=0)
+    Bm = torch.stack([getattr(state, f) for f in BOOL_FIELDS], dim=0)
+    return S, Bm
+
+
+def unpack_state(S: torch.Tensor, Bm: torch.Tensor, n: int) -> LoopState:
+    fields, at = {}, 0
+    for f, wdt in _widths(n).items():
+        fields[f] = S[at : at + wdt] if f in ("x", "w", "z2", "r", "theta", "peak_x", "peak_xi", "min_margin_x",
+                                              "min_margin_xi") else S[at]
+        at += wdt
+    return LoopState(**fields, failed=Bm[0], violated=Bm[1])
+
+
+def pack_gains(g: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """(c, a, gamma, sigma) (n, P, 1) and (zeta, zeta_m) (P, 1) -> G (4n+2, P, 1)."""
+    return torch.cat([*g[:4], g[4][None], g[5][None]], dim=0)
+
+
+def unpack_gains(G: torch.Tensor, n: int) -> tuple[torch.Tensor, ...]:
+    return (G[0:n], G[n : 2 * n], G[2 * n : 3 * n], G[3 * n : 4 * n], G[4 * n], G[4 * n + 1])
 
 
 @dataclass(eq=False)
 class Engine:
-    """Pure step functions over split states (float fields, bool fields)."""
+    """Pure step functions over packed tensors (see the module docstring)."""
 
     cfg: StepConfig
     name: str
@@ -50,22 +76,24 @@ class Engine:
 
 
 def _make_pure(cfg: StepConfig):
-    def forward(fl, bl, sig, eps, g):
-        st, _ = step(join(fl, bl), sig, eps, g, cfg)
-        return split(st)
+    n = cfg.scenario.n
 
-    def forward_record(fl, bl, sig, eps, g):
-        st, rec = step(join(fl, bl), sig, eps, g, cfg)
-        return split(st), tuple(rec)
+    def forward(S, Bm, sig, eps, G):
+        st, _ = step(unpack_state(S, Bm, n), sig, eps, unpack_gains(G, n), cfg)
+        return pack_state(st)
 
-    def vjp(fl, bl, sig, eps, g, cot, gacc):
-        def f(fl_, g_):
-            st, _ = step(join(fl_, bl), sig, eps, g_, cfg)
-            return split(st)[0]
+    def forward_record(S, Bm, sig, eps, G):
+        st, rec = step(unpack_state(S, Bm, n), sig, eps, unpack_gains(G, n), cfg)
+        return (*pack_state(st), *rec)
 
-        _, pullback = torch.func.vjp(f, fl, g)
-        cot_fl, cot_g = pullback(cot)
-        return cot_fl, tuple(a + b for a, b in zip(gacc, cot_g, strict=True))
+    def vjp(S, Bm, sig, eps, G, cot, acc):
+        def f(S_, G_):
+            st, _ = step(unpack_state(S_, Bm, n), sig, eps, unpack_gains(G_, n), cfg)
+            return pack_state(st)[0]
+
+        _, pullback = torch.func.vjp(f, S, G)
+        cot_S, cot_G = pullback(cot)
+        return cot_S, acc + cot_G
 
     return forward, forward_record, vjp
 
@@ -76,28 +104,23 @@ _LOCK = threading.Lock()
 
 def get_engine(cfg: StepConfig, compile: bool) -> Engine:
     """The engine for this configuration; compiled ones are cached and shared."""
-    fwd, fwd_rec, vjp = _make_pure(cfg)
     if not compile or os.environ.get("CFC_TORCH_NO_COMPILE"):
         why = " (compile disabled by CFC_TORCH_NO_COMPILE)" if compile else ""
-        return Engine(cfg, "eager" + why, fwd, fwd_rec, vjp)
+        return Engine(cfg, "eager" + why, *_make_pure(cfg))
     key = (id(cfg.scenario), cfg.dt, cfg.barrier_onset, cfg.state_limit, cfg.brownian_bridge)
     with _LOCK:
         eng = _CACHE.get(key)
         if eng is not None and eng.cfg.scenario is cfg.scenario:
             return eng
         opts = dict(dynamic=False, fullgraph=True)
-        eng = Engine(
-            cfg, "compiled",
-            torch.compile(fwd, **opts), torch.compile(fwd_rec, **opts), torch.compile(vjp, **opts),
-        )
+        eng = Engine(cfg, "compiled", *(torch.compile(fn, **opts) for fn in _make_pure(cfg)))
         _CACHE[key] = eng
         return eng
 
 
 def eager_twin(engine: Engine) -> Engine:
     """The same engine without compilation (fallback when a compiler fails)."""
-    fwd, fwd_rec, vjp = _make_pure(engine.cfg)
-    return Engine(engine.cfg, "eager", fwd, fwd_rec, vjp)
+    return Engine(engine.cfg, "eager", *_make_pure(engine.cfg))
 
 
 def record_from(tensors: tuple[torch.Tensor, ...]) -> Record:

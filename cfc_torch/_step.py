@@ -33,12 +33,12 @@ def SIG_COLUMNS(n: int) -> dict[str, slice]:
 
 
 class LoopState(NamedTuple):
-    """The loop carry. B = (P, paths); n states.
+    """The loop carry. B = (P, paths); channels first, so paths are the innermost axis.
 
-    Dynamics: x (*B, n), w (*B, n-1), z2 (*B, n-1), r (*B, n), theta (*B, n).
+    Dynamics: x (n, *B), w (n-1, *B), z2 (n-1, *B), r (n, *B), theta (n, *B).
     Status: failed, violated (*B,) bool; t_failed, t_violated (*B,) (inf when none).
     Running summaries (*B,): int_e2, int_e2_late, int_u2, int_v2, barrier_x, barrier_xi,
-    max_abs_e, max_abs_u, max_abs_v, log_survival (Brownian bridge); (*B, n): peak_x (max |x|/kc),
+    max_abs_e, max_abs_u, max_abs_v, log_survival (Brownian bridge); (n, *B): peak_x (max |x|/kc),
     peak_xi (max |ξ|/kb), min_margin_x (min kc - |x|), min_margin_xi (min kb - |ξ|).
     """
 
@@ -68,13 +68,13 @@ class LoopState(NamedTuple):
 
 
 class Record(NamedTuple):
-    """What one index k records (values at s_k): shapes (*B, n) or (*B,)."""
+    """What one index k records (values at s_k): shapes (n, *B) or (*B,)."""
 
     x: torch.Tensor
     xi: torch.Tensor
     r: torch.Tensor
     theta: torch.Tensor
-    w: torch.Tensor  # w[..., 0] = x_d
+    w: torch.Tensor  # w[0] = x_d
     v: torch.Tensor
     u: torch.Tensor
 
@@ -94,56 +94,58 @@ def _all_finite(*ts: torch.Tensor, limit: float | None = None) -> torch.Tensor:
     ok = None
     for t in ts:
         good = torch.isfinite(t) if limit is None else (t.abs() <= limit)  # NaN fails both
-        good = good.all(dim=-1)
+        good = good.all(dim=0)
         ok = good if ok is None else ok & good
     return ok
 
 
-def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor, gains: tuple[torch.Tensor, ...],
+def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: tuple[torch.Tensor, ...],
          cfg: StepConfig, final: bool = False) -> tuple[LoopState, Record]:
     """Advance from index k to k+1 (or, with final=True, only evaluate index k).
 
     Args:
-        state: the carry at t_k.
+        state: the carry at t_k (channels first).
         sig: signal row at t_k, shape (cols,) (see SIG_COLUMNS).
         eps: standard normal noise ε_k, shape (paths, r); ΔW_k = sqrt(dt) ε_k, shared over P.
-        gains: from Gains.broadcast, shaped (P, 1, n) and (P, 1, 1).
+            Unused (may be None) when final=True.
+        gains: (c, a, gamma, sigma) shaped (n, P, 1), then (zeta, zeta_m) shaped (P, 1).
     """
     sc = cfg.scenario
     n = sc.n
     col = SIG_COLUMNS(n)
     t = sig[col["t"]][0]
-    xd, xd_dot = sig[col["xd"]], sig[col["xd_dot"]]
-    kb, kb_dot, kc = sig[col["kb"]], sig[col["kb_dot"]], sig[col["kc"]]
+    xd, xd_dot = sig[col["xd"]][0], sig[col["xd_dot"]][0]
+    kb, kb_dot, kc = (sig[col[k]].reshape(n, 1, 1) for k in ("kb", "kb_dot", "kc"))
     w_int, w_late = sig[col["w_int"]][0], sig[col["w_late"]][0]
     x, w, z2, r, th = state.x, state.w, state.z2, state.r, state.theta
 
     laws = control_laws(x, w, z2, r, th, xd, xd_dot, kb, kb_dot, gains, sc.command_filter, sc.fuzzy, sc.options)
     alive = ~state.failed
     state_ok = _all_finite(x, w, z2, r, th, limit=cfg.state_limit)
-    ok_now = laws.barrier_ok & torch.isfinite(laws.v) & state_ok
+    v_finite = torch.isfinite(laws.v)
+    ok_now = laws.barrier_ok & v_finite & state_ok
     bad_now = alive & ~ok_now
     alive_now = alive & ok_now
     zero = torch.zeros_like(laws.v)
-    v = torch.where(alive_now, torch.where(torch.isfinite(laws.v), laws.v, zero), zero)
+    v = torch.where(alive_now, torch.where(v_finite, laws.v, zero), zero)
     u = sc.dead_zone(v)
-    e = x[..., 0] - xd[0]
+    e = x[0] - xd
 
     # Constraint check at t_k (SPEC §6): |x_i| >= kc_i, or a failure at this index.
     ax = x.abs()
     axi = laws.xi.abs()
     q_x = ax / kc
     q_xi = axi / kb
-    hit = (q_x >= 1.0).any(dim=-1) | bad_now
+    over = (q_x >= 1.0).any(dim=0)
+    hit = over | bad_now
 
     # Running summaries: integrals over paths alive at t_k, maxima over paths not failed before t_k.
     dt = cfg.dt
     wa = alive_now.to(x.dtype) * (w_int * dt)
     e2, u2, v2 = e * e, u * u, v * v
     onset = cfg.barrier_onset
-    bx = (torch.relu(q_x - onset) ** 2).sum(-1)
-    bxi = (torch.relu(q_xi - onset) ** 2).sum(-1)
-    am = alive[..., None]
+    bx = (torch.relu(q_x - onset) ** 2).sum(0)
+    bxi = (torch.relu(q_xi - onset) ** 2).sum(0)
     new = dict(
         int_e2=state.int_e2 + wa * e2,
         int_e2_late=state.int_e2_late + wa * w_late * e2,
@@ -154,70 +156,72 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor, gains: tuple[to
         max_abs_e=torch.where(alive, torch.maximum(state.max_abs_e, e.abs()), state.max_abs_e),
         max_abs_u=torch.where(alive, torch.maximum(state.max_abs_u, u.abs()), state.max_abs_u),
         max_abs_v=torch.where(alive, torch.maximum(state.max_abs_v, v.abs()), state.max_abs_v),
-        peak_x=torch.where(am, torch.maximum(state.peak_x, q_x), state.peak_x),
-        peak_xi=torch.where(am, torch.maximum(state.peak_xi, q_xi), state.peak_xi),
-        min_margin_x=torch.where(am, torch.minimum(state.min_margin_x, kc - ax), state.min_margin_x),
-        min_margin_xi=torch.where(am, torch.minimum(state.min_margin_xi, kb - axi), state.min_margin_xi),
+        peak_x=torch.where(alive, torch.maximum(state.peak_x, q_x), state.peak_x),
+        peak_xi=torch.where(alive, torch.maximum(state.peak_xi, q_xi), state.peak_xi),
+        min_margin_x=torch.where(alive, torch.minimum(state.min_margin_x, kc - ax), state.min_margin_x),
+        min_margin_xi=torch.where(alive, torch.minimum(state.min_margin_xi, kb - axi), state.min_margin_xi),
     )
-    w_full = torch.cat([xd.expand(*x.shape[:-1], 1), w], dim=-1)
+    w_full = torch.cat([xd.expand(1, *x.shape[1:]), w], dim=0)
     rec = Record(x=x, xi=laws.xi, r=r, theta=th, w=w_full, v=v, u=u)
 
     failed = state.failed | bad_now
-    t_failed = torch.where(bad_now, t.expand_as(state.t_failed), state.t_failed)
+    t_now = t.expand_as(state.t_failed)
+    t_failed = torch.where(bad_now, t_now, state.t_failed)
     if final:
         violated = state.violated | hit
-        t_violated = torch.where(hit & ~state.violated, t.expand_as(state.t_violated), state.t_violated)
+        t_violated = torch.where(hit & ~state.violated, t_now, state.t_violated)
         return state._replace(failed=failed, t_failed=t_failed, violated=violated, t_violated=t_violated,
                               **new), rec
 
     # Euler / Euler-Maruyama candidate, derivatives at s_k (SPEC §4 step 4).
     zeta, zeta_m = gains[4], gains[5]
-    lead = x.shape[:-1]
-    x_flat = x.reshape(-1, n)
-    f = sc.plant.drift(t, x_flat).reshape(x.shape)
-    h = sc.plant.diffusion(t, x_flat).reshape(*lead, n, sc.plant.r)
-    dW = eps * (dt**0.5)  # (paths, r)
-    noise = (h * dW[:, None, :]).sum(-1)
-    chain = torch.cat([x[..., 1:], u[..., None]], dim=-1)
+    B = x.shape[1:]
+    x_rows = x.reshape(n, -1).t()  # (paths, n) view for the user's plant (eq. 1)
+    f = sc.plant.drift(t, x_rows).t().reshape(n, *B)
+    h = sc.plant.diffusion(t, x_rows)  # (P*M, n, r)
+    dW = eps * (dt**0.5)  # (M, r)
+    M = dW.shape[0]
+    noise = (h.reshape(-1, M, n, sc.plant.r) * dW[None, :, None, :]).sum(-1)  # (P, M, n)
+    noise = noise.permute(2, 0, 1)
+    chain = torch.cat([x[1:], u[None]], dim=0)
     x_c = x + (chain + f) * dt + noise
-    w_c, z2_c = sc.command_filter.update(w, z2, laws.alpha[..., :-1], laws.wdot[..., 1:], zeta, zeta_m, dt)
+    w_c, z2_c = sc.command_filter.update(w, z2, laws.alpha[:-1], laws.wdot[1:], zeta, zeta_m, dt)
     r_c = r + dt * laws.r_dot
     th_c = th + dt * laws.theta_dot
     cand_ok = _all_finite(x_c, w_c, z2_c, r_c, th_c)
     alive_next = alive_now & cand_ok
     late_fail = alive_now & ~cand_ok
-    t_failed = torch.where(late_fail, (t + dt).expand_as(t_failed), t_failed)
+    t_failed = torch.where(late_fail, t_now + dt, t_failed)
     failed = failed | late_fail
+    t_hit = torch.where(late_fail & ~over, t_now + dt, t_now)
     hit = hit | late_fail
-    t_hit = torch.where(late_fail & ~(q_x >= 1.0).any(dim=-1), t + dt, t)
     violated = state.violated | hit
-    t_violated = torch.where(hit & ~state.violated, t_hit.expand_as(state.t_violated), state.t_violated)
+    t_violated = torch.where(hit & ~state.violated, t_hit, state.t_violated)
 
     log_surv = state.log_survival
     if cfg.brownian_bridge:
         # Probability that x_i crossed ±kc_i between t_k and t_{k+1} given both ends inside
         # (Gobet 2000; NUMERICS.md): p = exp(-2 d_k d_{k+1} / (σ_i² h)), σ_i² = Σ_j h_ij².
-        var = (h * h).sum(-1) * dt
-        var_s = torch.where(var > 0, var, torch.ones_like(var))
-        x0d, x1d = x.detach(), x_c.detach()
-        var = var.detach()
-        var_s = var_s.detach()
-        p_tot = torch.zeros_like(e).detach()
-        for sgn in (1.0, -1.0):
-            d0 = kc - sgn * x0d
-            d1 = kc - sgn * x1d
-            inside = (d0 > 0) & (d1 > 0) & (var > 0)
-            arg = torch.where(inside, -2.0 * d0 * d1 / var_s, torch.full_like(d0, -torch.inf))
-            p_tot = p_tot + torch.exp(arg).sum(-1)
-        p_tot = torch.clamp(p_tot, max=1.0 - 1e-12)
-        keep = alive_now & ~hit & ~state.violated
-        log_surv = torch.where(keep, log_surv + torch.log1p(-p_tot), log_surv)
+        with torch.no_grad():
+            var = ((h * h).sum(-1) * dt).reshape(-1, M, n).permute(2, 0, 1)  # (n, P, M)
+            var_s = torch.where(var > 0, var, torch.ones_like(var))
+            x0d, x1d = x.detach(), x_c.detach()
+            p_tot = torch.zeros_like(e)
+            for sgn in (1.0, -1.0):
+                d0 = kc - sgn * x0d
+                d1 = kc - sgn * x1d
+                inside = (d0 > 0) & (d1 > 0) & (var > 0)
+                arg = torch.where(inside, -2.0 * d0 * d1 / var_s, torch.full_like(d0, -torch.inf))
+                p_tot = p_tot + torch.exp(arg).sum(0)
+            p_tot = torch.clamp(p_tot, max=1.0 - 1e-12)
+            keep = alive_now & ~hit & ~state.violated
+            log_surv = torch.where(keep, log_surv + torch.log1p(-p_tot), log_surv)
     new["log_survival"] = log_surv
 
-    m = alive_next[..., None]
     nxt = state._replace(
-        x=torch.where(m, x_c, x), w=torch.where(m, w_c, w), z2=torch.where(m, z2_c, z2),
-        r=torch.where(m, r_c, r), theta=torch.where(m, th_c, th),
+        x=torch.where(alive_next, x_c, x), w=torch.where(alive_next, w_c, w),
+        z2=torch.where(alive_next, z2_c, z2), r=torch.where(alive_next, r_c, r),
+        theta=torch.where(alive_next, th_c, th),
         failed=failed, t_failed=t_failed, violated=violated, t_violated=t_violated, **new,
     )
     return nxt, rec

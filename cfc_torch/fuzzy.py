@@ -43,19 +43,42 @@ class FuzzyBasis:
     def rules(self) -> int:
         return self.centres.shape[0]
 
-    def log_memberships(self, X: torch.Tensor) -> torch.Tensor:
-        """L_l = Σ_j log μ_l(X_j). X: (..., d) -> (..., N)."""
+    def log_memberships(self, X: torch.Tensor, dim: int = -1) -> torch.Tensor:
+        """L_l = Σ_j log μ_l(X_j) up to a term that is the same for every rule.
+
+        Expanding -(X_j - c_lj)²/(2w²) = (c_lj X_j - c_lj²/2)/w² - X_j²/(2w²), the last term does
+        not depend on l and cancels in φ and S; dropping it keeps the logits small (no 0/0,
+        no overflow) and the cost at N·d multiply-adds. X: inputs along ``dim`` (size d);
+        returns the rules along the same position (size N).
+        """
         c = self.centres.to(dtype=X.dtype, device=X.device)
+        d = X.shape[dim]
         if c.dim() == 1:
-            c = c[:, None]  # (N, 1): same centres for every input
-        diff = X[..., None, :] - c  # (..., N, d)
-        return -(diff * diff).sum(-1) / (2.0 * self.width**2)
+            c = c[:, None].expand(c.shape[0], d)
+        if c.shape[1] != d:
+            raise ScenarioError(f"FuzzyBasis has centres for {c.shape[1]} inputs, X has {d} along dim {dim}")
+        Xf = X.movedim(dim, 0)  # (d, ...)
+        scale = 1.0 / self.width**2
+        cols = [Xf[j] for j in range(d)]
+        logits = []
+        for lrule in range(c.shape[0]):
+            acc = float(c[lrule, 0]) * cols[0]
+            for j in range(1, d):
+                acc = acc + float(c[lrule, j]) * cols[j]
+            logits.append(scale * acc - 0.5 * scale * float((c[lrule] ** 2).sum()))
+        return torch.stack(logits, dim=0).movedim(0, dim)
 
-    def phi(self, X: torch.Tensor) -> torch.Tensor:
-        """Normalised firing strengths φ(X), eq. (74). X: (..., d) -> (..., N)."""
-        return torch.softmax(self.log_memberships(X), dim=-1)
+    def phi(self, X: torch.Tensor, dim: int = -1) -> torch.Tensor:
+        """Normalised firing strengths φ(X), eq. (74). X: (..., d) -> (..., N) (along ``dim``)."""
+        return torch.softmax(self.log_memberships(X, dim), dim=dim)
 
-    def S(self, X: torch.Tensor) -> torch.Tensor:
-        """S = Φ^T Φ = Σ_l φ_l², in (0, 1]. X: (..., d) -> (...)."""
-        L = self.log_memberships(X)
-        return torch.exp(torch.logsumexp(2.0 * L, dim=-1) - 2.0 * torch.logsumexp(L, dim=-1))
+    def S(self, X: torch.Tensor, dim: int = -1) -> torch.Tensor:
+        """S = Φ^T Φ = Σ_l φ_l² ∈ (0, 1]; X: inputs along ``dim`` -> that dim removed.
+
+        With e_l = exp(L_l - max L): S = Σ e_l² / (Σ e_l)², N exponentials and no division by
+        zero (the largest e_l is 1).
+        """
+        L = self.log_memberships(X, dim).movedim(dim, 0)
+        e = torch.exp(L - L.max(dim=0).values)
+        tot = e.sum(0)
+        return (e * e).sum(0) / (tot * tot)

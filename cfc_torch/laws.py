@@ -50,15 +50,15 @@ class ControllerOptions:
 
 
 class LawsOutput(NamedTuple):
-    """Everything the laws compute at one step. Shapes: B = batch shape (P, paths)."""
+    """Everything the laws compute at one step. Channels first: B = batch shape (P, paths)."""
 
-    xi: torch.Tensor  # (*B, n) ξ_i
-    K: torch.Tensor  # (*B, n) kb⁴ - ξ⁴ (raw, may be <= 0)
-    alpha: torch.Tensor  # (*B, n) α_1..α_{n-1}, and m̂ v in the last column
+    xi: torch.Tensor  # (n, *B) ξ_i
+    K: torch.Tensor  # (n, *B) kb⁴ - ξ⁴ (raw, may be <= 0)
+    alpha: torch.Tensor  # (n, *B) α_1..α_{n-1}, and m̂ v in the last row
     v: torch.Tensor  # (*B,) the control before the dead zone
-    wdot: torch.Tensor  # (*B, n) ẇ_1 = ẋ_d, ẇ_i = ζ_{i,1}
-    r_dot: torch.Tensor  # (*B, n)
-    theta_dot: torch.Tensor  # (*B, n)
+    wdot: torch.Tensor  # (n, *B) ẇ_1 = ẋ_d, ẇ_i = ζ_{i,1}
+    r_dot: torch.Tensor  # (n, *B)
+    theta_dot: torch.Tensor  # (n, *B)
     barrier_ok: torch.Tensor  # (*B,) bool, every K_i > 0
 
 
@@ -79,52 +79,56 @@ def control_laws(
 ) -> LawsOutput:
     """Evaluate (25)-(27), (39)-(41), (53)-(55) and the filter derivative (13) at one step.
 
+    Channels come first so that the batch (paths) is the innermost, vectorised axis.
+
     Args:
-        x: plant state, (*B, n).   w: filter outputs w_2..w_n, (*B, n-1).
-        z2: filter states ζ_{i,2}, (*B, n-1).   r: compensation signals, (*B, n).
-        theta: adaptive estimates θ̂, (*B, n).
-        xd, xd_dot: reference and its rate, broadcastable to (*B, 1).
-        kb, kb_dot: barrier bounds and rates, broadcastable to (*B, n).
-        gains: (c, a, gamma, sigma, zeta, zeta_m) from `Gains.broadcast`, broadcastable to (*B, n) / (*B, 1).
+        x: plant state, (n, *B).   w: filter outputs w_2..w_n, (n-1, *B).
+        z2: filter states ζ_{i,2}, (n-1, *B).   r: compensation signals, (n, *B).
+        theta: adaptive estimates θ̂, (n, *B).
+        xd, xd_dot: reference and its rate, 0-dim (or broadcastable to B).
+        kb, kb_dot: barrier bounds and rates, broadcastable to (n, *B) (e.g. shape (n, 1, 1)).
+        gains: (c, a, gamma, sigma) broadcastable to (n, *B) (e.g. (n, P, 1)), then (zeta, zeta_m)
+            broadcastable to B (e.g. (P, 1)).
 
     A path whose K_i <= 0 gets K_i := 1 in every formula (flagged by ``barrier_ok``), so
     its values stay finite and no NaN reaches other paths or the gradients (NUMERICS.md).
     """
     c, a, gamma, sigma, zeta, zeta_m = gains
-    n = x.shape[-1]
-    w_full = torch.cat([xd.expand(*x.shape[:-1], 1), w], dim=-1)  # w_1 = x_d (14)
+    n = x.shape[0]
+    B = x.shape[1:]
+    w_full = torch.cat([xd.expand(1, *B), w], dim=0)  # w_1 = x_d (14)
     z = x - w_full
     xi = z - r
     xi2 = xi * xi
     K = kb**4 - xi2 * xi2
-    barrier_ok = (K > 0).all(dim=-1)
-    Ks = torch.where(K > 0, K, torch.ones_like(K))  # sanitised before any division or root
+    pos = K > 0
+    barrier_ok = pos.all(dim=0)
+    Ks = torch.where(pos, K, torch.ones_like(K))  # sanitised before any division or root
     inv_a2 = 1.0 / (a * a)
     fuzzy_coef = 0.5 * theta * xi2 * xi / Ks * inv_a2  # θ̂ ξ³ / (2 a² K), times S below
     common = -c * z - 0.75 * xi * Ks.pow(-1.0 / 3.0) + options.kb_rate_sign * xi * kb_dot / kb
     quartic = 0.25 * xi * Ks  # the (1/4) ξ_i K_i term of (39), (53) (not in (25))
 
-    alphas, wdots, S_cols = [], [], []
+    alphas, wdots, S_rows = [], [], []
     for i in range(n):
         if i == 0:
-            wdot_i = xd_dot.expand(*x.shape[:-1], 1)
+            wdot_i = xd_dot.expand(B)
         else:
-            wdot_i = command_filter.derivative(w[..., i - 1 : i], z2[..., i - 1 : i], alphas[i - 1], zeta, zeta_m)
-        X = torch.cat([x[..., i : i + 1], w_full[..., i : i + 1], wdot_i, xi[..., i : i + 1]], dim=-1)
-        S_i = fuzzy.S(X)[..., None]
-        alpha_i = common[..., i : i + 1] - fuzzy_coef[..., i : i + 1] * S_i
-        alpha_i = alpha_i + (wdot_i if i == 0 else -quartic[..., i : i + 1])  # ẋ_d in (25)
+            wdot_i = command_filter.derivative(w[i - 1], z2[i - 1], alphas[i - 1], zeta, zeta_m)
+        S_i = fuzzy.S(torch.stack([x[i], w_full[i], wdot_i, xi[i]], dim=0), dim=0)
+        alpha_i = common[i] - fuzzy_coef[i] * S_i
+        alpha_i = alpha_i + (wdot_i if i == 0 else -quartic[i])  # ẋ_d in (25)
         alphas.append(alpha_i)
         wdots.append(wdot_i)
-        S_cols.append(S_i)
-    alpha = torch.cat(alphas, dim=-1)
-    wdot = torch.cat(wdots, dim=-1)
-    S = torch.cat(S_cols, dim=-1)
-    v = alpha[..., n - 1] / options.m_hat
+        S_rows.append(S_i)
+    alpha = torch.stack(alphas, dim=0)
+    wdot = torch.stack(wdots, dim=0)
+    S = torch.stack(S_rows, dim=0)
+    v = alpha[n - 1] / options.m_hat
 
     # (26), (40), (54): compensation signals; the chain term uses w_{i+1} and r_{i+1} at step k.
-    r_dot_head = (w_full[..., 1:] - alpha[..., :-1] + r[..., 1:]) - c[..., :-1] * r[..., :-1]
-    r_dot = torch.cat([r_dot_head, -c[..., -1:] * r[..., -1:]], dim=-1)
+    r_dot_head = (w_full[1:] - alpha[:-1] + r[1:]) - c[:-1] * r[:-1]
+    r_dot = torch.cat([r_dot_head, -c[-1:] * r[-1:]], dim=0)
     # (27), (41), (55): adaptation with σ-modification.
     theta_dot = gamma * (xi2 * xi2 * xi2) * S * 0.5 * inv_a2 / (Ks * Ks) - sigma * theta
     return LawsOutput(xi=xi, K=K, alpha=alpha, v=v, wdot=wdot, r_dot=r_dot, theta_dot=theta_dot,

@@ -12,7 +12,7 @@ import torch.utils.checkpoint
 from ._errors import NoiseError, ScenarioError
 from ._step import SIG_COLUMNS, LoopState, Record, StepConfig, step
 from ._adjoint import rollout_with_adjoint
-from ._engine import eager_twin, get_engine, join, split
+from ._engine import eager_twin, get_engine, pack_gains, pack_state, unpack_state
 from .gains import Gains
 from .noise import BLOCK, NoiseStream
 from .result import Result
@@ -44,13 +44,13 @@ def _initial_state(sc: Scenario, P: int, M: int, dtype, device) -> LoopState:
     n = sc.n
     ini = sc.initial
 
-    def rep(v: torch.Tensor) -> torch.Tensor:
-        return v.to(dtype=dtype, device=device).expand(P, M, v.shape[0]).clone()
+    def rep(v: torch.Tensor) -> torch.Tensor:  # (k,) -> (k, P, M), channels first
+        return v.to(dtype=dtype, device=device).reshape(-1, 1, 1).expand(v.shape[0], P, M).clone()
 
     zeros = torch.zeros(P, M, dtype=dtype, device=device)
     inf = torch.full((P, M), math.inf, dtype=dtype, device=device)
     false = torch.zeros(P, M, dtype=torch.bool, device=device)
-    zn = torch.zeros(P, M, n, dtype=dtype, device=device)
+    zn = torch.zeros(n, P, M, dtype=dtype, device=device)
     return LoopState(
         x=rep(ini.x), w=rep(ini.w), z2=rep(ini.zeta2), r=rep(ini.r), theta=rep(ini.theta),
         failed=false, t_failed=inf, violated=false.clone(), t_violated=inf.clone(),
@@ -172,7 +172,8 @@ def simulate(
         raise ScenarioError(f"dtype = {dtype}; use torch.float64 or torch.float32")
 
     P = gains.population
-    g = tuple(t.unsqueeze(1) for t in gains.broadcast(sc.n, dtype=dtype, device=device))  # (P,1,n), (P,1,1)
+    c_, a_, gam_, sig_, zeta_, zeta_m_ = gains.broadcast(sc.n, dtype=dtype, device=device)
+    g = (*(t.t().unsqueeze(-1) for t in (c_, a_, gam_, sig_)), zeta_, zeta_m_)  # (n, P, 1) x4, (P, 1) x2
     Pn = 1 if P is None else P
     cfg = StepConfig(scenario=sc, dt=float(dt), barrier_onset=float(barrier_onset), state_limit=float(state_limit),
                      brownian_bridge=bool(brownian_bridge))
@@ -197,7 +198,8 @@ def simulate(
         engine_name = "eager (compiled path has no gradient with recorded trajectories; use record_every=None)"
         eng = None
     if eng is not None and not (need_grad and record_every is None):
-        fl, bl = split(state)
+        S, Bm = pack_state(state)
+        G = pack_gains(g).contiguous()
         k = 0
         with torch.no_grad():
             while k < steps:
@@ -205,13 +207,13 @@ def simulate(
                 eps = noise[k:k1] if stream is None else stream.take(k1 - k)
                 for j in range(k, k1):
                     if record_every is not None and j % record_every == 0:
-                        (fl, bl), rec = eng.forward_record(fl, bl, sig[j], eps[j - k], g)
+                        S, Bm, *rec = eng.forward_record(S, Bm, sig[j], eps[j - k], G)
                         recs.append(Record(*rec))
                         rec_rows.append(j)
                     else:
-                        fl, bl = eng.forward(fl, bl, sig[j], eps[j - k], g)
+                        S, Bm = eng.forward(S, Bm, sig[j], eps[j - k], G)
                 k = k1
-        state = join(fl, bl)
+        state = unpack_state(S, Bm, sc.n)
     elif eng is None:
         seg = checkpoint_every or BLOCK
         k = 0
@@ -232,7 +234,9 @@ def simulate(
         recs.append(last)
         rec_rows.append(steps)
 
-    def out(tensor: torch.Tensor) -> torch.Tensor:
+    def out(tensor: torch.Tensor) -> torch.Tensor:  # (P, M) or channels-first (n, P, M) -> ([P], M[, n])
+        if tensor.dim() == 3:
+            tensor = tensor.permute(1, 2, 0)
         return tensor if P is not None else tensor.squeeze(0)
 
     traj = {}
@@ -240,7 +244,9 @@ def simulate(
         if record_every is None:
             traj[name] = None
         else:
-            stacked = torch.stack([getattr(rr, name) for rr in recs], dim=0)
+            stacked = torch.stack([getattr(rr, name) for rr in recs], dim=0)  # (T', [n,] P, M)
+            if stacked.dim() == 4:
+                stacked = stacked.permute(0, 2, 3, 1)
             traj[name] = stacked if P is not None else stacked.squeeze(1)
     bridge = None
     if brownian_bridge:
@@ -283,13 +289,14 @@ def _compiled_engine(cfg, state, sig, noise, stream, g, need_grad, M):
     eng = get_engine(cfg, True)
     if eng.name != "compiled":
         return eng, eng.name
-    fl, bl = split(state)
+    S, Bm = pack_state(state)
+    G = pack_gains(g).detach().contiguous()
     eps0 = torch.zeros(M, cfg.scenario.plant.r, dtype=sig.dtype, device=sig.device)
     try:
         with torch.no_grad():
-            out = eng.forward(fl, bl, sig[0], eps0, g)
+            S1, _ = eng.forward(S, Bm, sig[0], eps0, G)
             if need_grad:
-                eng.vjp(fl, bl, sig[0], eps0, g, out[0], tuple(torch.zeros_like(t) for t in g))
+                eng.vjp(S, Bm, sig[0], eps0, G, S1, torch.zeros_like(G))
     except Exception as exc:  # any compiler failure: fall back, and say so in Result.engine
         msg = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
         return eager_twin(eng), f"eager (compile failed: {msg})"
