@@ -23,7 +23,10 @@ class _Rollout(torch.autograd.Function):
     def forward(ctx, engine: Engine, Bm0, sig, eps, segment: int, S0, G):
         steps = sig.shape[0]
         checkpoints = []
-        S, Bm = S0, Bm0
+        # Detached inputs: the compiled functions were built (and are guarded) for tensors
+        # that do not require grad; this also keeps dynamo from touching .grad of non-leaves.
+        G = G.detach()
+        S, Bm = S0.detach(), Bm0
         with torch.no_grad():
             for k in range(steps):
                 if k % segment == 0:
@@ -31,14 +34,14 @@ class _Rollout(torch.autograd.Function):
                 S, Bm = engine.forward(S, Bm, sig[k], eps[k], G)
         ctx.engine, ctx.sig, ctx.eps, ctx.segment = engine, sig, eps, segment
         ctx.checkpoints = checkpoints
-        ctx.save_for_backward(G)
+        ctx.G = G
         ctx.mark_non_differentiable(Bm)
         return S, Bm
 
     @staticmethod
     def backward(ctx, grad_S, grad_Bm):
         engine, sig, eps, segment = ctx.engine, ctx.sig, ctx.eps, ctx.segment
-        (G,) = ctx.saved_tensors
+        G = ctx.G
         S0 = ctx.checkpoints[0][0]
         cot = torch.zeros_like(S0) if grad_S is None else grad_S.contiguous()
         acc = torch.zeros_like(G)
@@ -56,7 +59,7 @@ class _Rollout(torch.autograd.Function):
                 for k in reversed(range(k0, k1)):
                     S_k, Bm_k = states[k - k0]
                     cot, acc = engine.vjp(S_k, Bm_k, sig[k], eps[k], G, cot, acc)
-        ctx.checkpoints = None
+        ctx.checkpoints = ctx.G = None
         return None, None, None, None, None, cot, acc
 
 

@@ -293,7 +293,10 @@ def _compiled_engine(cfg, state, sig, noise, stream, g, need_grad, M):
     G = pack_gains(g).detach().contiguous()
     eps0 = torch.zeros(M, cfg.scenario.plant.r, dtype=sig.dtype, device=sig.device)
     try:
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            # torch's compiler stack raises its own DeprecationWarnings while compiling; under
+            # `-W error` they would abort the compile.
+            warnings.simplefilter("ignore", DeprecationWarning)
             S1, _ = eng.forward(S, Bm, sig[0], eps0, G)
             if need_grad:
                 eng.vjp(S, Bm, sig[0], eps0, G, S1, torch.zeros_like(G))

@@ -1,0 +1,92 @@
+"""The fast path (torch.compile + fused VJP adjoint) equals the plain eager path.
+
+Values and gradients on a short horizon, in float64. One scenario object is shared so
+that the compiled functions are built once for the module (compiling costs ~30-60 s).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import cfc_torch as C
+
+STEPS, PATHS = 150, 6
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return C.presets.paper_example_1()
+
+
+def _gains(sc, requires_grad: bool):
+    pg = sc.paper_gains
+    leaves = {k: getattr(pg, k).clone().requires_grad_(requires_grad) for k in ("c", "a", "gamma", "sigma", "zeta")}
+    leaves["zeta_m"] = C.gains.default_zeta_m(pg.zeta).clone().requires_grad_(requires_grad)
+    return leaves, C.Gains(**leaves)
+
+
+def _cost(res):
+    # Every differentiable summary enters, so every part of the adjoint is exercised.
+    return (res.int_e2.mean() + 1e-3 * res.int_u2.mean() + 1e-4 * res.int_v2.mean() + res.barrier_x.mean()
+            + res.barrier_xi.mean() + res.peak_x.sum() + res.peak_xi.sum() + res.max_abs_e.mean()
+            + 1e-3 * res.max_abs_u.mean() - res.min_margin_x.sum() * 1e-2 + res.int_e2_late.mean())
+
+
+SUMMARIES = ("int_e2", "int_e2_late", "int_u2", "int_v2", "barrier_x", "barrier_xi", "max_abs_e", "max_abs_u",
+             "max_abs_v", "peak_x", "peak_xi", "min_margin_x", "min_margin_xi", "t_failed", "t_violated")
+
+
+def test_forward_values_agree(scenario):
+    kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, seed=3, record_every=None)
+    with torch.no_grad():
+        plain = C.simulate(scenario, scenario.paper_gains, **kw)
+        fast = C.simulate(scenario, scenario.paper_gains, compile=True, **kw)
+    assert fast.engine == "compiled", fast.engine
+    assert plain.engine == "eager"
+    for name in SUMMARIES:
+        torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-10, atol=1e-10, msg=name)
+    assert torch.equal(fast.violated, plain.violated) and torch.equal(fast.failed, plain.failed)
+
+
+def test_gradients_agree(scenario):
+    kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, seed=4, record_every=None)
+    grads = []
+    for compile in (False, True):
+        leaves, G = _gains(scenario, True)
+        res = C.simulate(scenario, G, compile=compile, checkpoint_every=40, **kw)
+        _cost(res).backward()
+        grads.append({k: v.grad.clone() for k, v in leaves.items()})
+        if compile:
+            assert res.engine == "compiled + adjoint", res.engine
+    for k in grads[0]:
+        assert torch.isfinite(grads[0][k]).all()
+        assert grads[0][k].abs().sum() > 0, f"d cost / d {k} is zero: the test would not see a wrong adjoint"
+        torch.testing.assert_close(grads[1][k], grads[0][k], rtol=1e-8, atol=1e-12, msg=k)
+
+
+def test_adjoint_segment_length_does_not_change_the_gradient(scenario):
+    kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, seed=5, record_every=None, compile=True)
+    out = []
+    for seg in (7, 1000):
+        leaves, G = _gains(scenario, True)
+        _cost(C.simulate(scenario, G, checkpoint_every=seg, **kw)).backward()
+        out.append(leaves["c"].grad.clone())
+    torch.testing.assert_close(out[0], out[1], rtol=1e-12, atol=1e-14)
+
+
+def test_disabling_compile_says_so(scenario, monkeypatch):
+    monkeypatch.setenv("CFC_TORCH_NO_COMPILE", "1")
+    with torch.no_grad():
+        res = C.simulate(scenario, scenario.paper_gains, t_final=0.02, n_paths=2, seed=0, compile=True)
+    assert "compile disabled" in res.engine
+
+
+@pytest.mark.slow
+def test_recorded_trajectories_agree(scenario):
+    kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, seed=6, record_every=5)
+    with torch.no_grad():
+        plain = C.simulate(scenario, scenario.paper_gains, **kw)
+        fast = C.simulate(scenario, scenario.paper_gains, compile=True, **kw)
+    for name in ("t", "x", "xi", "r", "theta", "w", "v", "u"):
+        torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-10, atol=1e-10, msg=name)
