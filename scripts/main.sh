@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The README's main job: set-up (idempotent), then autotune paper example 1 and print the
+# table of tuned against paper gains on the same held-out noise. Extra args go to cfc-tune
+# (e.g. --resume after a Ctrl-C). Results: runs/paper-example-1/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+OUT=${OUT:-runs/paper-example-1}
+args=(--preset paper-example-1 --out "$OUT")
+if [ -e "$OUT/checkpoint.pt" ] && [[ " $* " != *" --resume "* ]]; then args+=(--resume); fi
+exec cfc-tune "${args[@]}" "$@"
