@@ -151,6 +151,13 @@ def simulate(
             )
         if not noise.is_floating_point():
             raise NoiseError(f"noise has dtype {noise.dtype}; pass standard normal floats")
+        bad = ~torch.isfinite(noise)
+        if bool(bad.any()):
+            k, m, j = (int(i) for i in bad.nonzero()[0])
+            raise NoiseError(
+                f"noise[{k}, {m}, {j}] = {float(noise[k, m, j])} is not finite; ε must be finite standard normal "
+                "draws (a non-finite increment would put NaN into every gradient)"
+            )
         if dtype is not None and noise.dtype != dtype:
             raise NoiseError(f"noise has dtype {noise.dtype} but dtype = {dtype}; cast the noise or drop dtype")
         dtype = noise.dtype
@@ -170,6 +177,9 @@ def simulate(
         stream = NoiseStream(M, sc.plant.r, seed, dtype=dtype, device=device)
     if dtype not in (torch.float32, torch.float64):
         raise ScenarioError(f"dtype = {dtype}; use torch.float64 or torch.float32")
+    if dtype != torch.float64 or device.type != "cpu":
+        # The scenario checked its plant in float64 on the CPU; check it in the run's dtype too.
+        sc.plant.check(sc.initial.x.to(dtype=dtype, device=device)[None].expand(2, sc.n).clone())
 
     P = gains.population
     c_, a_, gam_, sig_, zeta_, zeta_m_ = gains.broadcast(sc.n, dtype=dtype, device=device)

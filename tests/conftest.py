@@ -1,0 +1,30 @@
+"""Shared fixtures. One intra-op thread (NUMERICS.md: faster for small batches, and the
+tests share a 2-core machine); the default dtype is left alone, so every check below asks
+for float64 explicitly."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import cfc_torch as ct
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def ex1() -> ct.Scenario:
+    """Paper example 1 (SPEC §5), a frozen dataclass, so one instance serves every test."""
+    return ct.presets.paper_example_1()
+
+
+@pytest.fixture(scope="session")
+def ex2() -> ct.Scenario:
+    """Paper example 2 as printed (infeasible kc_3, allow_infeasible=True)."""
+    return ct.presets.paper_example_2()
+
+
+@pytest.fixture
+def gen() -> torch.Generator:
+    """A fresh CPU generator with a fixed seed (nothing seeds torch globally)."""
+    return torch.Generator().manual_seed(20250)
