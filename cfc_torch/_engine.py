@@ -39,20 +39,35 @@ def _widths(n: int) -> dict[str, int]:
     return {f: width.get(f, 1) for f in FLOAT_FIELDS}
 
 
+def _pack_fields(fields) -> torch.Tensor:
+    return torch.cat([t if t.dim() == 3 else t[None] for t in fields], dim=0)
+
+
+def _unpack_fields(S: torch.Tensor, n: int) -> tuple[torch.Tensor, ...]:
+    """Views of S, one per float field of LoopState (channels-first rows, or one row squeezed)."""
+    out, at = [], 0
+    for f, wdt in _widths(n).items():
+        out.append(S[at : at + wdt] if f in _CHANNEL_FIELDS else S[at])
+        at += wdt
+    return tuple(out)
+
+
+_CHANNEL_FIELDS = frozenset(("x", "w", "z2", "r", "theta", "peak_x", "peak_xi", "min_margin_x", "min_margin_xi"))
+
+
 def pack_state(state: LoopState) -> tuple[torch.Tensor, torch.Tensor]:
     """LoopState -> (S (D, P, M) float, Bm (2, P, M) bool)."""
-    S = torch.cat([t if t.dim() == 3 else t[None] for t in (getattr(state, f) for f in FLOAT_FIELDS)], dim=0)
+    S = _pack_fields(getattr(state, f) for f in FLOAT_FIELDS)
     Bm = torch.stack([getattr(state, f) for f in BOOL_FIELDS], dim=0)
     return S, Bm
 
 
+def _join(fields: tuple[torch.Tensor, ...], Bm: torch.Tensor) -> LoopState:
+    return LoopState(**dict(zip(FLOAT_FIELDS, fields, strict=True)), failed=Bm[0], violated=Bm[1])
+
+
 def unpack_state(S: torch.Tensor, Bm: torch.Tensor, n: int) -> LoopState:
-    fields, at = {}, 0
-    for f, wdt in _widths(n).items():
-        fields[f] = S[at : at + wdt] if f in ("x", "w", "z2", "r", "theta", "peak_x", "peak_xi", "min_margin_x",
-                                              "min_margin_xi") else S[at]
-        at += wdt
-    return LoopState(**fields, failed=Bm[0], violated=Bm[1])
+    return _join(_unpack_fields(S, n), Bm)
 
 
 def pack_gains(g: tuple[torch.Tensor, ...]) -> torch.Tensor:
@@ -87,13 +102,16 @@ def _make_pure(cfg: StepConfig):
         return (*pack_state(st), *rec)
 
     def vjp(S, Bm, sig, eps, G, cot, acc):
-        def f(S_, G_):
-            st, _ = step(unpack_state(S_, Bm, n), sig, eps, unpack_gains(G_, n), cfg)
-            return pack_state(st)[0]
+        # Differentiate w.r.t. the unpacked fields, not the packed S: the backward of ~20
+        # slices of one tensor would be ~20 full-size slice-scatters per step (measured: the
+        # VJP ran ~2x slower packed). Inputs and outputs stay packed for the call overhead.
+        def f(fields_, gains_):
+            st, _ = step(_join(fields_, Bm), sig, eps, gains_, cfg)
+            return tuple(getattr(st, k) for k in FLOAT_FIELDS)
 
-        _, pullback = torch.func.vjp(f, S, G)
-        cot_S, cot_G = pullback(cot)
-        return cot_S, acc + cot_G
+        _, pullback = torch.func.vjp(f, _unpack_fields(S, n), unpack_gains(G, n))
+        cot_fields, cot_gains = pullback(_unpack_fields(cot, n))
+        return _pack_fields(cot_fields), acc + pack_gains(cot_gains)
 
     return forward, forward_record, vjp
 
