@@ -133,6 +133,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="intra-op threads (1 is fastest here)")
     ap.add_argument("--out", type=Path, default=None, help="JSON path (default benchmarks/results/<host>.json)")
     ap.add_argument("--skip-baselines", action="store_true")
+    ap.add_argument("--only", choices=("forward", "gradient"), help="run one section (merged into an existing --out)")
     ap.add_argument("--grad-case", nargs=5, metavar=("M", "T", "DTYPE", "ENGINE", "SEGMENT"), help=argparse.SUPPRESS)
     ap.add_argument("--forward-case", nargs=4, metavar=("M", "STEPS", "DTYPE", "THREADS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -154,7 +155,15 @@ def main() -> None:
                     "threads": a.threads},
         "forward": [], "threads": [], "gradient": [], "gpu": [],
     }
+    out = a.out or HERE / "results" / f"{platform.node() or 'machine'}.json"
+    if a.only and out.exists():
+        old = json.loads(out.read_text())
+        for key in ("forward", "threads", "gradient", "gpu"):
+            if key in old and key not in (("forward", "threads") if a.only == "forward" else ("gradient",)):
+                report[key] = old[key]
     sizes = [256, 4096] if quick else [256, 4096, 65536]
+    if a.only == "gradient":
+        sizes = []
     for M in sizes:
         steps = {256: 3000, 4096: 1000, 65536: 200}[M] // (3 if quick else 1)
         row = {"paths": M, "steps": steps}
@@ -166,7 +175,7 @@ def main() -> None:
             row["torchsde_f64"] = torchsde_forward(M, max(50, steps // 5))
         report["forward"].append(row)
         _print_forward(row)
-    for th in (1, 2):
+    for th in (1, 2) if a.only != "gradient" else ():
         r = _sub(["--forward-case", "4096", str(600 if quick else 1500), "float64", str(th)], th)
         report["threads"].append({"threads": th, **r})
         print(f"threads={th}: compiled f64 4096 paths: {r.get('path_steps_per_s', float('nan')) / 1e6:.3f} M path-steps/s")
@@ -175,14 +184,17 @@ def main() -> None:
              (1024, "float64", "compiled", 100), (1024, "float32", "compiled", 100)]
     if quick:
         cases = cases[:2]
+    if a.only == "forward":
+        cases = []
     for M, dtn, eng, seg in cases:
         r = _sub(["--grad-case", str(M), str(T), dtn, eng, str(seg)], a.threads)
         report["gradient"].append(r)
         _print_grad(r)
     # Eager autograd baseline over a short horizon (its 30 s cost is ~steps x this per-step time).
-    r = _sub(["--grad-case", "256", "1.0", "float64", "eager", "none"], a.threads)
-    report["gradient"].append(r)
-    _print_grad(r)
+    if a.only != "forward":
+        r = _sub(["--grad-case", "256", "1.0", "float64", "eager", "none"], a.threads)
+        report["gradient"].append(r)
+        _print_grad(r)
     if a.gpu and torch.cuda.is_available():
         report["machine"]["gpu"] = torch.cuda.get_device_name(0)
         for M in (10_000, 100_000, 1_000_000):
@@ -190,7 +202,6 @@ def main() -> None:
                 r = cfc_forward(M, 1000, dtype, True, device="cuda")
                 report["gpu"].append({"paths": M, "dtype": str(dtype), **r})
                 print(f"GPU {M} paths {dtype}: {r['path_steps_per_s'] / 1e9:.3f} G path-steps/s")
-    out = a.out or HERE / "results" / f"{platform.node() or 'machine'}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")
     tmp.write_text(json.dumps(report, indent=2))
