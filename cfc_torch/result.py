@@ -81,7 +81,10 @@ class Result:
     def metrics(self, confidence: float = 0.95) -> dict[str, Any]:
         """SPEC §6 metrics, averaged over paths (lists over candidates when there is a population).
 
-        rms_e = sqrt(mean_paths ∫e²/T); rms_e_late over [T/2, T]; max_abs_e = max over paths;
+        rms_e = sqrt(mean_paths ∫e²/T); rms_e_late over [T/2, T]; rms_u, rms_v likewise. These
+        means are over the paths that did not fail (a failed path's integrals stop at its failure
+        time, which would flatter it); they are NaN when every path failed, and
+        ``tracked_paths`` says how many entered. max_abs_e = max over paths;
         violation_fraction with its one-sided Clopper-Pearson upper bound; rms/max of u and v;
         failed_fraction; bridge_expected_extra = Σ bridge crossing probabilities of paths not
         seen violating (an estimate of violations missed between grid points).
@@ -96,21 +99,26 @@ class Result:
                 return t if i is None else t[i]
             T, Tl = self.steps * self.dt, self.late_duration
 
+            def rms(t, i, duration):
+                ok = ~sel(self.failed, i)
+                return math.sqrt(float(sel(t, i)[ok].mean()) / duration) if bool(ok.any()) else math.nan
+
             def one(i):
                 viol = sel(self.violated, i)
                 k, m = int(viol.sum()), viol.numel()
                 out = {
                     "paths": m,
-                    "rms_e": math.sqrt(float(sel(self.int_e2, i).mean()) / T),
-                    "rms_e_late": math.sqrt(float(sel(self.int_e2_late, i).mean()) / Tl),
+                    "tracked_paths": int((~sel(self.failed, i)).sum()),
+                    "rms_e": rms(self.int_e2, i, T),
+                    "rms_e_late": rms(self.int_e2_late, i, Tl),
                     "max_abs_e": float(sel(self.max_abs_e, i).max()),
                     "violations": k,
                     "violation_fraction": k / m,
                     "violation_upper": clopper_pearson_upper(k, m, confidence),
                     "failed_fraction": float(sel(self.failed, i).float().mean()),
-                    "rms_u": math.sqrt(float(sel(self.int_u2, i).mean()) / T),
+                    "rms_u": rms(self.int_u2, i, T),
                     "max_abs_u": float(sel(self.max_abs_u, i).max()),
-                    "rms_v": math.sqrt(float(sel(self.int_v2, i).mean()) / T),
+                    "rms_v": rms(self.int_v2, i, T),
                     "max_abs_v": float(sel(self.max_abs_v, i).max()),
                     "peak_x": sel(self.peak_x, i).max(dim=0).values.tolist(),
                     "peak_xi": sel(self.peak_xi, i).max(dim=0).values.tolist(),

@@ -123,6 +123,16 @@ def test_metrics(ex1):
     assert m["rms_e_late"] == pytest.approx(math.sqrt(float(res.int_e2_late.mean()) / res.late_duration), rel=1e-14)
     assert res.late_duration == pytest.approx(0.1)
     assert m["violations"] == int(res.violated.sum())
+    assert m["tracked_paths"] == 5
+
+
+def test_metrics_leave_failed_paths_out_of_the_tracking_means(ex2):
+    # Printed example 2: every path crosses a barrier within ~0.1 s (SPEC §7); its frozen
+    # integrals must not enter rms_e as if it had tracked well.
+    res = ct.simulate(ex2, ex2.paper_gains, t_final=0.3, n_paths=4, seed=0, record_every=None)
+    m = res.metrics()
+    assert m["failed_fraction"] == 1.0 and m["tracked_paths"] == 0
+    assert math.isnan(m["rms_e"]) and math.isnan(m["rms_e_late"]) and math.isnan(m["rms_u"])
     assert m["violation_fraction"] == m["violations"] / 5
     assert m["violation_upper"] == pytest.approx(ct.clopper_pearson_upper(m["violations"], 5))
     assert m["rms_u"] == pytest.approx(math.sqrt(float(res.int_u2.mean()) / T), rel=1e-14)
