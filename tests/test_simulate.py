@@ -124,6 +124,11 @@ def test_metrics(ex1):
     assert res.late_duration == pytest.approx(0.1)
     assert m["violations"] == int(res.violated.sum())
     assert m["tracked_paths"] == 5
+    assert m["violation_fraction"] == m["violations"] / 5
+    assert m["violation_upper"] == pytest.approx(ct.clopper_pearson_upper(m["violations"], 5))
+    assert m["rms_u"] == pytest.approx(math.sqrt(float(res.int_u2.mean()) / T), rel=1e-14)
+    assert m["max_abs_v"] == float(res.max_abs_v.max())
+    assert m["peak_x"] == res.peak_x.max(0).values.tolist()
 
 
 def test_metrics_leave_failed_paths_out_of_the_tracking_means(ex2):
@@ -133,11 +138,6 @@ def test_metrics_leave_failed_paths_out_of_the_tracking_means(ex2):
     m = res.metrics()
     assert m["failed_fraction"] == 1.0 and m["tracked_paths"] == 0
     assert math.isnan(m["rms_e"]) and math.isnan(m["rms_e_late"]) and math.isnan(m["rms_u"])
-    assert m["violation_fraction"] == m["violations"] / 5
-    assert m["violation_upper"] == pytest.approx(ct.clopper_pearson_upper(m["violations"], 5))
-    assert m["rms_u"] == pytest.approx(math.sqrt(float(res.int_u2.mean()) / T), rel=1e-14)
-    assert m["max_abs_v"] == float(res.max_abs_v.max())
-    assert m["peak_x"] == res.peak_x.max(0).values.tolist()
 
 
 @pytest.mark.parametrize("k, n", [(0, 10), (1, 10), (5, 100), (50, 100), (3, 3000), (0, 1)])
