@@ -37,7 +37,10 @@ class Result:
             grid points (Brownian bridge), or None if not computed.
         t_final, dt, steps: the horizon.
         warnings: messages about the scenario (e.g. infeasible bounds), empty if none.
-        engine: which code path ran ("eager", "compiled", or "eager (compile failed: ...)").
+        engine: which code path ran ("eager", "compiled", "compiled + adjoint", or
+            "eager (...)" saying why the compiled path was not used).
+        final_state: the loop carry at T (internal layout: channels first, (n, P, M)); for
+            inspection and tests, not a stable interface.
     """
 
     t: torch.Tensor | None

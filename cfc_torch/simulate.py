@@ -194,7 +194,7 @@ def simulate(
     engine_name = "eager"
     eng = None
     if compile:
-        eng, engine_name = _compiled_engine(cfg, state, sig, noise, stream, g, need_grad, M)
+        eng, engine_name = _compiled_engine(cfg, state, sig, g, need_grad, M)
 
     rec_rows: list[int] = []
     recs: list = []
@@ -294,7 +294,7 @@ def _checkpointed(state, sig, eps, gains, cfg, mask, step_fn):
     return st, recs
 
 
-def _compiled_engine(cfg, state, sig, noise, stream, g, need_grad, M):
+def _compiled_engine(cfg, state, sig, g, need_grad, M):
     """The compiled engine, probed once on the first step; eager (saying why) if compiling fails."""
     eng = get_engine(cfg, True)
     if eng.name != "compiled":
