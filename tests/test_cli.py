@@ -1,0 +1,182 @@
+"""The console scripts cfc-tune and cfc-verify: happy paths, bad input, Ctrl-C and --resume."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tuning import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "examples" / "results" / "paper_gains_example_1.json"
+TINY = ["--preset", "paper-example-1", "--iterations", "2", "--paths", "4", "--horizon", "0.2", "--check-every", "1",
+        "--check-paths", "4", "--verify-paths", "8", "--verify-batch", "8", "--no-progress", "--no-compile"]
+
+
+@pytest.fixture
+def safe_gains(tmp_path):
+    p = tmp_path / "safe.json"
+    p.write_text(json.dumps({"c": [2.0] * 3, "a": [2.0] * 3, "gamma": [1.0] * 3, "sigma": [0.1] * 3, "zeta": 20.0}))
+    return p
+
+
+def _strip(history):
+    return [{k: v for k, v in h.items() if k != "wall_s"} for h in history]
+
+
+def test_tune_happy_path(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = cli.tune_main([*TINY, "--out", str(out)])
+    assert rc == 3  # 8 held-out paths can never bound the violation probability by 1e-3
+    printed = capsys.readouterr().out
+    for row in ("rms_e", "rms_e_late", "max |e|", "violation fraction", "upper bound", "rms u", "paper", "tuned"):
+        assert row in printed
+    data = json.loads((out / "gains.json").read_text())
+    for key in ("scenario", "gains", "verification", "history", "command", "seeds", "versions", "comparison"):
+        assert key in data
+    assert set(data["gains"]) == {"c", "a", "gamma", "sigma", "zeta", "zeta_m"}
+    assert data["gains"]["zeta_m"] is not None
+    assert data["verified"] is False and data["verification"]["paths"] == 8
+    assert data["scenario"]["name"] == "paper-example-1" and data["command"].startswith("cfc-tune --preset")
+    tune_lo, tune_hi = data["seeds"]["tune"]
+    assert all(not (tune_lo <= s < tune_hi) for s in data["seeds"]["verify"])
+    assert len(data["history"]) == 2
+    csv = (out / "history.csv").read_text().splitlines()
+    assert csv[0].startswith("iteration,") and len(csv) == 3
+    assert "paper" in (out / "report.txt").read_text()
+    # a cfc-tune output file is a valid cfc-verify input
+    rc = cli.verify_main([str(out / "gains.json"), "--preset", "paper-example-1", "--horizon", "0.2", "--paths", "8",
+                          "--no-progress", "--no-compile"])
+    assert rc == 3
+
+
+def test_tune_exit_0_when_verified(tmp_path, safe_gains, capsys):
+    out = tmp_path / "run"
+    rc = cli.tune_main([*TINY, "--out", str(out), "--start", str(safe_gains), "--tune", "c", "--level", "0.5"])
+    assert rc == 0
+    data = json.loads((out / "gains.json").read_text())
+    assert data["verified"] is True and data["verification"]["violations"] == 0
+    assert "VERIFIED" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--iterations", "-1"], "iterations"),
+    (["--tune", "c,kappa"], "unknown gain"),
+    (["--config", "no/such/file.toml"], "cannot read"),
+    (["--horizon", "0.15", "--dt", "0.1"], "whole number of steps"),
+    (["--level", "2"], "level"),
+])
+def test_tune_bad_input_exits_2(tmp_path, capsys, extra, message):
+    rc = cli.tune_main([*TINY, "--out", str(tmp_path / "run"), *extra])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+
+
+def test_tune_refuses_the_printed_example_2(tmp_path, capsys):
+    rc = cli.tune_main(["--preset", "paper-example-2", "--out", str(tmp_path / "run"), "--iterations", "1"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "infeasible" in err and "kc_3" in err and "--allow-infeasible" in err
+
+
+def test_argparse_errors_exit_2(tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        cli.tune_main(["--preset", "paper-example-7", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        cli.tune_main(["--preset", "paper-example-1"])  # --out is required
+    assert exc.value.code == 2
+
+
+def test_out_folder_rules(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.tune_main([*TINY, "--out", str(out), "--resume"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_ctrl_c_saves_and_resume_gives_the_same_result(tmp_path, monkeypatch, capsys):
+    ref = tmp_path / "ref"
+    args = [*TINY, "--iterations", "3"]
+    assert cli.tune_main([*args, "--out", str(ref)]) == 3
+    expected = json.loads((ref / "gains.json").read_text())
+
+    real_update = cli.Progress.update
+
+    def interrupt(self, done, info=""):
+        if self.label == "tune" and done == 2:
+            raise KeyboardInterrupt
+        real_update(self, done, info)
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(cli.Progress, "update", interrupt)
+    args_on = [a for a in args if a != "--no-progress"]  # the bar must exist to be interrupted
+    assert cli.tune_main([*args_on, "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert "checkpoint saved" in err and "--resume" in err
+    assert (out / "checkpoint.pt").is_file() and not (out / "gains.json").exists()
+    assert cli.tune_main([*args_on, "--out", str(out)]) == 2  # not without --resume
+    monkeypatch.setattr(cli.Progress, "update", real_update)
+    assert cli.tune_main([*args, "--out", str(out), "--resume"]) == 3
+    got = json.loads((out / "gains.json").read_text())
+    assert got["gains"] == expected["gains"]
+    assert _strip(got["history"]) == _strip(expected["history"])
+    assert got["verification"]["violations"] == expected["verification"]["violations"]
+    # resuming a finished run reprints it
+    assert cli.tune_main([*args, "--out", str(out), "--resume"]) == 3
+    # a different job cannot resume this folder
+    assert cli.tune_main([*args, "--paths", "5", "--out", str(out), "--resume"]) == 2
+
+
+def test_verify_happy_and_bad(tmp_path, safe_gains, capsys):
+    rc = cli.verify_main([str(safe_gains), "--preset", "paper-example-1", "--horizon", "0.2", "--paths", "10",
+                          "--level", "0.5", "--compare-paper", "--json", str(tmp_path / "v.json"), "--no-progress",
+                          "--no-compile"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "VERIFIED" in printed and "paper" in printed
+    rep = json.loads((tmp_path / "v.json").read_text())["reports"]["gains"]
+    assert rep["violations"] == 0 and rep["verified"] and rep["role"] == "verify"
+    assert cli.verify_main([str(PAPER), "--preset", "paper-example-1", "--horizon", "0.2", "--paths", "10",
+                            "--no-progress", "--no-compile"]) == 3
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert cli.verify_main([str(bad), "--preset", "paper-example-1", "--no-progress"]) == 2
+    assert "does not parse" in capsys.readouterr().err
+    assert cli.verify_main([str(tmp_path / "none.json"), "--preset", "paper-example-1"]) == 2
+    assert cli.verify_main([str(safe_gains), "--no-progress"]) == 2  # no scenario
+    assert "no scenario" in capsys.readouterr().err
+    clash = tmp_path / "clash.json"
+    clash.write_text(json.dumps({"gains": json.loads(safe_gains.read_text()), "seeds": {"tune": [500_000, 500_010]}}))
+    assert cli.verify_main([str(clash), "--preset", "paper-example-1", "--horizon", "0.2", "--paths", "4"]) == 2
+    assert "used for tuning" in capsys.readouterr().err
+    assert cli.verify_main([str(safe_gains), "--preset", "paper-example-2", "--paths", "4"]) == 2
+    assert "infeasible" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_real_sigint_and_resume(tmp_path):
+    """A real Ctrl-C (SIGINT) to the console script, then --resume, equals an uninterrupted run."""
+    args = [sys.executable, "-m", "tuning.cli", *TINY, "--iterations", "4", "--no-progress"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    ref = subprocess.run([*args, "--out", str(tmp_path / "ref")], env=env, capture_output=True, text=True, check=False)
+    assert ref.returncode == 3, ref.stderr
+    out = tmp_path / "run"
+    proc = subprocess.Popen([*args, "--out", str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.time() + 300
+    while not (out / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode in (130, 3), err  # 3 if it finished before the signal landed
+    res = subprocess.run([*args, "--out", str(out), "--resume"], env=env, capture_output=True, text=True, check=False)
+    assert res.returncode == 3, res.stderr
+    a = json.loads((tmp_path / "ref" / "gains.json").read_text())
+    b = json.loads((out / "gains.json").read_text())
+    assert a["gains"] == b["gains"] and _strip(a["history"]) == _strip(b["history"])

@@ -1,0 +1,53 @@
+"""The examples run at tiny sizes (as CI runs them)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", ROOT / "examples" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_custom_plant_example(capsys):
+    mod = _load("custom_plant")
+    assert mod.main(["--iterations", "2", "--paths", "4", "--horizon", "0.2", "--verify-paths", "8"]) == 0
+    out = capsys.readouterr().out
+    assert "reproduces the library one: True" in out and "rms_e_late" in out
+
+
+def test_compare_gains_example(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    mod = _load("compare_gains")
+    tuned = tmp_path / "tuned.json"
+    safe = {"c": [2.0] * 3, "a": [2.0] * 3, "gamma": [1.0] * 3, "sigma": [0.1] * 3, "zeta": 20.0}
+    tuned.write_text(json.dumps({"gains": safe, "command": "test", "history": [
+        {"iteration": 1, "cost": 1.0, "violation_fraction": 0.5, "grad_norm": 2.0},
+        {"iteration": 2, "cost": 0.5, "violation_fraction": 0.1, "grad_norm": 1.0, "check_passed": True,
+         "check_score": 0.4}]}))
+    rc = mod.main(["--tuned", str(tuned), "--paths", "4", "--horizon", "0.2", "--plot-paths", "1",
+                   "--out", str(tmp_path / "fig")])
+    assert rc == 0
+    assert (tmp_path / "fig" / "trajectories.png").stat().st_size > 1000
+    assert (tmp_path / "fig" / "history.png").stat().st_size > 1000
+    assert "tuned" in capsys.readouterr().out
+    assert mod.main(["--tuned", str(tmp_path / "missing.json")]) == 2
+
+
+def test_shipped_gain_files_load():
+    import cfc_torch
+
+    paper = cfc_torch.Gains.from_json((ROOT / "examples" / "results" / "paper_gains_example_1.json").read_text())
+    assert paper.c.tolist() == [5.7] * 3 and float(paper.zeta) == 20.0
+    tuned = ROOT / "examples" / "results" / "paper_example_1_tuned.json"
+    if tuned.exists():
+        data = json.loads(tuned.read_text())
+        assert {"scenario", "gains", "verification", "history", "command", "seeds", "versions"} <= set(data)
+        cfc_torch.Gains.from_json(tuned.read_text())

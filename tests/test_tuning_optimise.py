@@ -1,0 +1,162 @@
+"""tuning.optimise: a tiny tune lowers the cost, resumes exactly, and never claims more than it checked."""
+
+import dataclasses
+
+import pytest
+import torch
+
+import cfc_torch
+from tuning.cost import CostWeights, cost
+from tuning.optimise import TunerSettings, TuningInterrupted, learning_rate, select_and_verify, tune
+from tuning.params import GainSpace
+from tuning.verify import VerificationSettings
+
+SAFE = cfc_torch.Gains.uniform(3, c=2.0, a=2.0, gamma=1.0, sigma=0.1, zeta=20.0)
+HOT = cfc_torch.Gains.uniform(3, c=5.7, a=2.0, gamma=1.0, sigma=0.1, zeta=200.0)  # |x_3| > kc_3 within 0.3 s
+
+
+def _cost_at(sc, gains, settings, seed_index=0):
+    from tuning.seeds import seed_for
+
+    res = cfc_torch.simulate(sc, gains, t_final=settings.horizon, n_paths=settings.paths,
+                             seed=seed_for(settings.seed, "tune", seed_index), record_every=None)
+    return float(cost(res).total)
+
+
+def test_tiny_tune_lowers_the_cost(ex1):
+    space = GainSpace(start=ex1.paper_gains, n=3, tune="c,zeta")
+    s = TunerSettings(iterations=3, paths=8, horizon=0.25, noise="fixed", lr=0.2, check_every=0, check_paths=4,
+                      patience=None)  # float32 minibatches (the default); the costs below are float64
+    vs = VerificationSettings(t_final=0.25, batch=4)
+    res = tune(ex1, space, settings=s, verification=vs)
+    hist = res.history
+    assert len(hist) == 3 and [h["iteration"] for h in hist] == list(range(1, 4))
+    for key in ("cost", "tracking_late", "peak", "violation_fraction", "grad_norm", "c_1", "zeta", "lr"):
+        assert key in hist[0]
+    final = space.to_gains(res.state["theta"])
+    before = _cost_at(ex1, ex1.paper_gains, s)
+    after = _cost_at(ex1, final, s)
+    assert after < 0.8 * before
+    assert "check_passed" in hist[-1]  # the last iterate is always checked
+
+
+def _settings(**kw):
+    base = dict(iterations=3, paths=4, horizon=0.1, check_every=2, check_paths=4, lr=0.2, patience=None)
+    base.update(kw)
+    return TunerSettings(**base)
+
+
+def test_resume_after_interruption_gives_the_same_result(ex1):
+    space = GainSpace(start=ex1.paper_gains, n=3)
+    vs = VerificationSettings(t_final=0.1, batch=4)
+    s = _settings()
+    full = tune(ex1, space, settings=s, verification=vs)
+
+    saved = {}
+
+    def stop_at_2(record, state):
+        if record["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(TuningInterrupted) as exc:
+        tune(ex1, space, settings=s, verification=vs, checkpoint=lambda st: saved.update(state=st), callback=stop_at_2)
+    assert exc.value.iteration == 2 and saved["state"]["iteration"] == 2
+    resumed = tune(ex1, space, settings=s, verification=vs, resume=saved["state"])
+    assert torch.equal(resumed.state["theta"], full.state["theta"])
+    strip = [{k: v for k, v in h.items() if k != "wall_s"} for h in full.history]
+    assert [{k: v for k, v in h.items() if k != "wall_s"} for h in resumed.history] == strip
+    assert resumed.source == full.source
+
+    with pytest.raises(ValueError, match="other settings"):
+        tune(ex1, space, settings=dataclasses.replace(s, paths=7), verification=vs, resume=saved["state"])
+
+
+def test_a_passing_start_is_kept_when_nothing_beats_it(ex1):
+    # lr so small that iterates stay at the start's score; a passing start is the best from the outset.
+    space = GainSpace(start=SAFE, n=3, tune="c")
+    s = _settings(iterations=2, lr=1e-9, check_every=1, check_paths=8)
+    res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.1, batch=8))
+    assert res.start_passed_check and res.passed_check
+    assert res.state["start_check"]["passed"]
+    assert res.history[0]["best_verified_score"] is not None
+
+
+def test_select_and_verify_falls_back_to_a_verified_start(ex1):
+    # The "tuned" candidate violates; the start is safe: return the start, and count the second
+    # look (Bonferroni: confidence 97.5%, and more paths if the level needs them).
+    vs = VerificationSettings(paths=14, batch=7, t_final=0.3, level=0.2, seed=4)
+    out = select_and_verify(ex1, HOT, source="iteration 5", start=SAFE, start_passed_check=True,
+                            references={}, verification=vs)
+    assert not out.table["tuned"].verified
+    assert out.gains is SAFE and out.source.startswith("start (fallback")
+    assert out.report.looks == 2 and out.report.confidence_effective == pytest.approx(0.975)
+    # 0 in 14 paths bounds p by 0.193 at 95%; at 97.5% the level 0.2 needs 17 paths
+    assert cfc_torch.paths_needed(0.2, 0.975) == 17
+    assert out.report.verified and out.report.paths == 17
+    # Without a passing start there is no fallback: the tuned gains come back, not verified.
+    out2 = select_and_verify(ex1, HOT, source="iteration 5", start=SAFE, start_passed_check=False,
+                             references={"paper": ex1.paper_gains}, verification=vs)
+    assert out2.gains is HOT and not out2.report.verified
+    assert set(out2.table) == {"tuned", "paper", "start"}
+
+
+def test_infeasible_is_refused(ex2):
+    space = GainSpace(start=ex2.paper_gains, n=3)
+    with pytest.raises(cfc_torch.InfeasibleScenarioError, match="infeasible"):
+        tune(ex2, space, settings=_settings(), verification=VerificationSettings(t_final=3.0))
+
+
+def test_learning_rate_schedule():
+    s = TunerSettings(iterations=11, lr=0.1, lr_final=0.1, warmup=0)
+    assert learning_rate(s, 0) == pytest.approx(0.1)
+    assert learning_rate(s, 10) == pytest.approx(0.01)
+    assert learning_rate(s, 5) == pytest.approx(0.055)
+    w = TunerSettings(iterations=10, lr=0.1, warmup=4, lr_schedule="constant")
+    assert [round(learning_rate(w, i), 6) for i in range(5)] == [0.025, 0.05, 0.075, 0.1, 0.1]
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError, match="optimizer"):
+        TunerSettings(optimizer="lbfgs")
+    with pytest.raises(ValueError, match="paths"):
+        TunerSettings(paths=0)
+    with pytest.raises(ValueError, match="noise"):
+        TunerSettings(noise="sometimes")
+    assert CostWeights().failure == 10.0
+
+
+def test_zeta_gradient_comes_from_crn_central_differences(ex1):
+    # Autodiff ignores how the filter's sign() switches move (NUMERICS.md): the tuner replaces the
+    # ζ entry of the gradient by a central difference of the same minibatch cost, same noise.
+    space = GainSpace(start=ex1.paper_gains, n=3, tune="c,zeta")
+    s = _settings(iterations=1, check_every=0, dtype="float64")
+    res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.1, batch=4))
+    rec = res.history[0]
+    assert "grad_fd_zeta" in rec and "grad_autodiff_zeta" in rec and "grad_fd_c_1" not in rec
+    from tuning.seeds import seed_for
+
+    theta = space.to_theta()
+    i = space.labels().index("zeta")
+    h = s.fd_step
+    vals = []
+    for sign in (1.0, -1.0):
+        th = theta.clone()
+        th[i] += sign * h
+        r = cfc_torch.simulate(ex1, space.to_gains(th), t_final=0.1, n_paths=4, seed=seed_for(0, "tune", 0),
+                               record_every=None)
+        vals.append(float(cost(r).total))
+    assert rec["grad_fd_zeta"] == pytest.approx((vals[0] - vals[1]) / (2 * h), rel=1e-9)
+    none = tune(ex1, space, settings=dataclasses.replace(s, zeroth_order=()),
+                verification=VerificationSettings(t_final=0.1, batch=4))
+    assert "grad_fd_zeta" not in none.history[0]
+    assert none.history[0]["grad_norm"] != rec["grad_norm"]
+
+
+def test_failed_checks_widen_the_safety_margin(ex1):
+    space = GainSpace(start=HOT, n=3, tune="c")
+    s = _settings(iterations=2, horizon=0.3, check_every=1, zeroth_order=(), margin_step=0.1, margin_floor=0.65)
+    res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.3, batch=4))
+    assert [h["check_passed"] for h in res.history] == [False, False]
+    assert [h["barrier_onset"] for h in res.history] == pytest.approx([0.8, 0.7])
+    assert res.state["barrier_onset"] == pytest.approx(0.65)  # floored
+    assert not res.passed_check

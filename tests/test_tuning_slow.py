@@ -1,0 +1,47 @@
+"""Full-horizon checks (minutes each): run with `pytest -m slow`."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+import cfc_torch
+from tuning import cli
+from tuning.verify import VerificationSettings, verify
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNED = ROOT / "examples" / "results" / "paper_example_1_tuned.json"
+
+
+@pytest.mark.slow
+def test_paper_gains_violate_on_most_full_horizon_paths(ex1):
+    """SPEC §7: with the paper's gains |x_3| exceeds kc_3 on ~98% of 30 s paths."""
+    rep = verify(ex1, ex1.paper_gains, VerificationSettings(paths=200, batch=200, seed=11))
+    assert rep.violation_fraction > 0.9 and not rep.verified
+    assert rep.metrics["peak_x"][2] > 1.0 > max(rep.metrics["peak_x"][:2])
+    assert 0.09 < rep.metrics["rms_e_late"] < 0.13
+
+
+@pytest.mark.slow
+def test_shipped_tuned_gains_reverify_on_fresh_noise(capsys):
+    """The shipped result, verified again on held-out seeds it never saw (another --seed)."""
+    if not TUNED.exists():
+        pytest.skip("no shipped tuned result")
+    data = json.loads(TUNED.read_text())
+    seed = data["seeds"]["seed"] + 1
+    rc = cli.verify_main([str(TUNED), "--preset", "paper-example-1", "--paths", "3000", "--seed", str(seed),
+                          "--no-progress"])
+    assert rc == (0 if data["verified"] else 3)
+    assert data["verification"]["paths"] >= 3000 and data["verification"]["t_final"] == 30.0
+
+
+@pytest.mark.slow
+def test_short_cli_tune_of_the_amended_example_2(tmp_path):
+    cfg = ROOT / "tuning" / "configs" / "paper_example_2_amended.toml"
+    rc = cli.tune_main(["--config", str(cfg), "--out", str(tmp_path / "ex2"), "--iterations", "3", "--paths", "16",
+                        "--horizon", "1", "--check-every", "1", "--check-paths", "32", "--verify-paths", "64",
+                        "--no-progress", "--no-compile"])
+    assert rc == 3
+    data = json.loads((tmp_path / "ex2" / "gains.json").read_text())
+    assert data["scenario"]["feasibility"] == []
+    assert cfc_torch.presets.paper_example_2().feasibility()

@@ -1,0 +1,31 @@
+"""tuning: the autotuner, verification and command line on top of cfc_torch.
+
+Data flows one way: scenario + gains -> simulate -> cost / verify -> optimise -> report.
+Public names are re-exported here.
+"""
+
+__version__ = "0.1.0"
+
+from .config import Config as Config
+from .config import ConfigError as ConfigError
+from .config import load_config as load_config
+from .cost import CostValue as CostValue
+from .cost import CostWeights as CostWeights
+from .cost import cost as cost
+from .cost import performance as performance
+from .optimise import FinalOutcome as FinalOutcome
+from .optimise import TuneResult as TuneResult
+from .optimise import TunerSettings as TunerSettings
+from .optimise import TuningInterrupted as TuningInterrupted
+from .optimise import select_and_verify as select_and_verify
+from .optimise import tune as tune
+from .params import GainSpace as GainSpace
+from .params import ParamError as ParamError
+from .random_search import random_search as random_search
+from .report import comparison_table as comparison_table
+from .seeds import role_range as role_range
+from .seeds import seed_for as seed_for
+from .verify import VerificationReport as VerificationReport
+from .verify import VerificationSettings as VerificationSettings
+from .verify import verify as verify
+from .verify import verify_population as verify_population

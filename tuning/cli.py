@@ -1,0 +1,431 @@
+"""Command line: `cfc-tune` and `cfc-verify` (console scripts in pyproject.toml).
+
+    cfc-tune --preset paper-example-1 --out runs/ex1                 # tune, verify, print the table
+    cfc-tune --preset paper-example-1 --out runs/ex1 --resume        # continue after Ctrl-C
+    cfc-tune --preset paper-example-1 --out runs/tiny --iterations 3 --paths 16 --horizon 2
+    cfc-tune --config tuning/configs/paper_example_2_amended.toml --out runs/ex2
+    cfc-verify runs/ex1/gains.json --preset paper-example-1 --paths 3000 --seed 1
+
+--horizon/--dt set the scenario's horizon and step (checks, verification, and the minibatches
+unless --tune-horizon is shorter). Exit codes: 0 verified, 3 finished but not verified, 2 bad
+input (with a message), 130 Ctrl-C (cfc-tune: checkpoint saved; the same command with
+--resume continues it and gives the result an uninterrupted run would have given).
+
+Precedence of settings: built-in defaults < the --config file < command-line flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import torch
+
+import cfc_torch
+from cfc_torch import Gains
+
+from .config import Config, ConfigError, load_config, preset_scenario
+from .cost import CostWeights
+from .io import write_json
+from .optimise import TunerSettings, TuningInterrupted, minibatch_horizon
+from .params import GainSpace, ParamError, parse_tune
+from .report import comparison_table
+from .run import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_NOT_VERIFIED, EXIT_VERIFIED, RunError, TuneJob, run_job
+from .seeds import SeedError
+from .verify import VerificationSettings, check_feasible, verify_population
+
+__all__ = ["Progress", "tune_main", "verify_main"]
+
+
+# ---------------------------------------------------------------------------- progress
+class Progress:
+    """A one-line progress bar with ETA on a stream (stderr); plain lines when not a terminal."""
+
+    def __init__(self, total: int, *, label: str, stream: TextIO | None = None, enabled: bool = True) -> None:
+        self.total, self.label, self.enabled = max(total, 1), label, enabled
+        self.stream = sys.stderr if stream is None else stream
+        self.t0 = time.perf_counter()
+        self.start_done: int | None = None  # set by the first update (a resumed run starts part-way)
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def update(self, done: int, info: str = "") -> None:
+        if not self.enabled:
+            return
+        if self.start_done is None:
+            self.start_done = max(0, done - 1)
+        frac = min(1.0, done / self.total)
+        elapsed = time.perf_counter() - self.t0
+        rate_n = done - self.start_done
+        eta = elapsed / rate_n * (self.total - done) if rate_n > 0 else math.nan
+        width = 24
+        bar = "#" * int(frac * width) + "-" * (width - int(frac * width))
+        line = f"{self.label} [{bar}] {done}/{self.total} {100 * frac:3.0f}% ETA {_hms(eta)}" + (
+            f" | {info}" if info else "")
+        if self.tty:
+            self.stream.write("\r\x1b[2K" + line)
+            if done >= self.total:
+                self.stream.write("\n")
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _hms(s: float) -> str:
+    if not math.isfinite(s):
+        return "--:--"
+    s = round(s)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+
+
+# ---------------------------------------------------------------------------- shared parsing
+class _Parser(argparse.ArgumentParser):
+    """argparse exits 2 on bad flags already; keep its message format."""
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=sorted(cfc_torch.presets.PRESETS), help="a paper example (SPEC §5)")
+    p.add_argument("--config", type=Path, help="TOML file: a custom scenario and/or settings (see tuning/config.py)")
+    p.add_argument("--horizon", type=float, help="horizon T in seconds of the scenario, checks and verification "
+                   "(default: the scenario's, 30 s for the presets)")
+    p.add_argument("--dt", type=float, help="step in seconds (default: the scenario's, 1e-3)")
+    p.add_argument("--seed", type=int, default=None, help="run seed; noise seeds by role derive from it (default 0)")
+    p.add_argument("--allow-infeasible", action="store_true",
+                   help="run on a scenario whose bounds reach <= 0 (results are never verified there)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: fastest here)")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help="use simulate's fused torch.compile path (default; it falls back to eager where it cannot "
+                   "compile; --no-compile for tiny runs, where compiling costs more than it saves)")
+
+
+def _resolve_scenario(args: argparse.Namespace, cfg: Config | None) -> tuple[cfc_torch.Scenario, dict[str, Any]]:
+    if args.preset and cfg is not None and cfg.scenario is not None:
+        raise ConfigError(f"--preset {args.preset} and the [scenario] of {args.config} both give a scenario; "
+                          "give one of them")
+    if args.preset:
+        sc, info = preset_scenario(args.preset), {"preset": args.preset}
+    elif cfg is not None and cfg.scenario is not None:
+        sc, info = cfg.scenario, {"config": str(args.config)}
+    else:
+        raise ConfigError("no scenario: give --preset NAME (e.g. paper-example-1) or a --config with [scenario]")
+    kw = {}
+    if args.horizon is not None:
+        kw["t_final"] = args.horizon
+    if args.dt is not None:
+        kw["dt"] = args.dt
+    if kw:
+        sc = dataclasses.replace(sc, **kw)
+    steps = sc.t_final / sc.dt
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        raise ConfigError(f"--horizon {sc.t_final:g} is not a whole number of steps --dt {sc.dt:g}")
+    return sc, info
+
+
+def _settings(cls: type, base: dict[str, Any], flags: dict[str, Any], where: str) -> Any:
+    kw = dict(base)
+    kw.update({k: v for k, v in flags.items() if v is not None})
+    try:
+        return cls(**kw)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+
+
+def _load_gains_file(path: Path) -> tuple[Gains, dict[str, Any]]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the gains file ({exc.strerror})") from exc
+    gains = Gains.from_json(text)
+    meta: dict[str, Any] = {}
+    try:
+        import json
+
+        data = json.loads(text)
+        meta = data if isinstance(data, dict) else {}
+    except ValueError:
+        pass
+    # A written-out default ζ_m (cfc-tune files) goes back to "tied to ζ".
+    if gains.zeta_m is not None:
+        dflt = cfc_torch.gains.default_zeta_m(gains.zeta)
+        if bool(torch.allclose(gains.zeta_m.to(torch.float64), dflt.to(torch.float64), rtol=1e-12, atol=0)):
+            gains = dataclasses.replace(gains, zeta_m=None)
+    return gains, meta
+
+
+def _allow_recompiles(enabled: bool) -> None:
+    """Workaround: let torch.compile keep more specialisations per function.
+
+    A run simulates several shapes (minibatch, finite-difference population, check batch,
+    verification population, baseline groups); cfc_torch's compiled step is specialised per
+    shape and hits dynamo's default limit of 8 recompiles, after which new shapes run without
+    the fused kernels (measured: a minibatch iteration went from ~15 s to ~35 s). Raising the
+    limit is process-global, so only the command line does it, not the library.
+    """
+    if not enabled:
+        return
+    try:
+        import torch._dynamo
+
+        cfg = torch._dynamo.config
+        for name in ("recompile_limit", "cache_size_limit"):
+            if hasattr(cfg, name):
+                setattr(cfg, name, max(64, getattr(cfg, name)))
+    except Exception:  # an old or absent dynamo: nothing to raise
+        pass
+
+
+def _fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+# ---------------------------------------------------------------------------- cfc-tune
+def _tune_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cfc-tune", description="Autotune the controller gains on a scenario, verify them on held-out "
+                "noise and print a table of tuned against paper gains.")
+    _scenario_args(p)
+    p.add_argument("--out", type=Path, required=True, help="output folder (gains.json, history.csv, report.txt, checkpoint.pt)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--tune", help="gains to tune, comma-separated (default: c,a,gamma,sigma,zeta)")
+    p.add_argument("--start", type=Path, help="start gains from a JSON file (default: the paper gains)")
+    p.add_argument("--c-min", type=float, help="floor of c (default 1.5, SPEC §3.3)")
+    g = p.add_argument_group("tuner")
+    g.add_argument("--iterations", type=int, help="optimiser iterations (default 40)")
+    g.add_argument("--paths", type=int, help="paths per minibatch (default 256)")
+    g.add_argument("--tune-horizon", type=float, help="horizon of the minibatches (default 10 s, at most --horizon)")
+    g.add_argument("--lr", type=float, help="learning rate in log-gain units (default 0.1)")
+    g.add_argument("--optimizer", choices=("adam", "sgd"))
+    g.add_argument("--lr-schedule", choices=("cosine", "constant"))
+    g.add_argument("--noise", choices=("fresh", "fixed"), help="fresh minibatch noise every iteration, or fixed")
+    g.add_argument("--dtype", choices=("float32", "float64"), help="minibatch precision (default float32)")
+    g.add_argument("--grad-clip", type=float, help="clip each gradient entry to +-this (default 1)")
+    g.add_argument("--grad-checkpoint", type=int, help="steps per activation-checkpoint segment (default: auto)")
+    g.add_argument("--check-every", type=int, help="check the iterate on the check batch every N iterations (default 5)")
+    g.add_argument("--check-paths", type=int, help="paths of the check batch (default 1000)")
+    g.add_argument("--patience", type=int, help="early stop after N iterations without improvement (0: never)")
+    g.add_argument("--zeroth-order", help="gains whose gradient comes from CRN central differences instead of "
+                   "autodiff, comma-separated, or 'none' (default: zeta,zeta_m)")
+    g.add_argument("--fd-step", type=float, help="central-difference step in log-gain units (default 0.05)")
+    g.add_argument("--random-search", type=int, help="also run the random-search baseline with N candidates")
+    v = p.add_argument_group("verification")
+    v.add_argument("--verify-paths", type=int, help="held-out paths (default 3000)")
+    v.add_argument("--verify-batch", type=int, help="paths per simulate call (default 1000)")
+    v.add_argument("--level", type=float, help="required bound on the violation probability (default 1e-3)")
+    v.add_argument("--confidence", type=float, help="of the Clopper-Pearson bound (default 0.95)")
+    v.add_argument("--bridge", action="store_true", help="also estimate between-step crossings (Brownian bridge)")
+    p.add_argument("--plots", action="store_true", help="write trajectories.png and history.png to --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    return p
+
+
+def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
+    cfg = load_config(args.config) if args.config else None
+    scenario, info = _resolve_scenario(args, cfg)
+    cfgt = dict(cfg.tuner) if cfg else {}
+    seed = args.seed if args.seed is not None else cfgt.pop("seed", 0)
+    cfgt.pop("seed", None)
+    if "horizon" in cfgt and args.tune_horizon is None:
+        args.tune_horizon = cfgt.pop("horizon")
+    patience = args.patience
+    # The CLI compiles by default (the library's settings do not); a config's [tune] compile counts too.
+    compile_ = args.compile if args.compile is not None else bool(cfgt.pop("compile", True))
+    cfgv = dict(cfg.verify) if cfg else {}
+    cfgv.pop("compile", None)
+    flags = dict(iterations=args.iterations, paths=args.paths, horizon=args.tune_horizon, dt=args.dt, lr=args.lr,
+                 optimizer=args.optimizer, lr_schedule=args.lr_schedule, noise=args.noise, dtype=args.dtype,
+                 grad_clip=args.grad_clip, grad_checkpoint=args.grad_checkpoint, check_every=args.check_every,
+                 check_paths=args.check_paths, seed=seed, allow_infeasible=True if args.allow_infeasible else None,
+                 compile=compile_, fd_step=args.fd_step,
+                 zeroth_order=None if args.zeroth_order is None else tuple(
+                     n.strip() for n in args.zeroth_order.split(",") if n.strip() and n.strip() != "none"))
+    settings = _settings(TunerSettings, cfgt, flags, "tuner settings")
+    if patience is not None:
+        settings = dataclasses.replace(settings, patience=None if patience == 0 else patience)
+    weights = _settings(CostWeights, cfg.cost if cfg else {}, {}, "[cost]")
+    vflags = dict(paths=args.verify_paths, batch=args.verify_batch, level=args.level, confidence=args.confidence,
+                  seed=seed, brownian_bridge=True if args.bridge else None,
+                  allow_infeasible=True if args.allow_infeasible else None, compile=compile_)
+    verification = _settings(VerificationSettings, cfgv, vflags, "verification settings")
+    verification = dataclasses.replace(verification, t_final=scenario.t_final, dt=scenario.dt)
+    if settings.allow_infeasible != verification.allow_infeasible:
+        raise ConfigError("allow_infeasible differs between [tune] and [verify]; use --allow-infeasible")
+    if args.start:
+        start, _ = _load_gains_file(args.start)
+    elif cfg is not None and cfg.start is not None:
+        start = cfg.start
+    elif scenario.paper_gains is not None:
+        start = scenario.paper_gains
+    else:
+        raise ConfigError("no start gains: the scenario has no paper gains; give [start] in the config or --start FILE")
+    tune_names = parse_tune(args.tune if args.tune is not None else (cfg.tune if cfg and cfg.tune else None))
+    c_min = args.c_min if args.c_min is not None else (cfg.c_min if cfg and cfg.c_min is not None else 1.5)
+    space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=cfg.box if cfg else {})
+    refs = {}
+    if scenario.paper_gains is not None:
+        refs["paper"] = scenario.paper_gains if start is not scenario.paper_gains else start
+    rs = args.random_search if args.random_search is not None else (cfg.random_search if cfg and cfg.random_search
+                                                                    else 0)
+    return TuneJob(scenario=scenario, space=space, settings=settings, weights=weights, verification=verification,
+                   out=args.out, references=refs, random_search=rs, command=["cfc-tune", *argv],
+                   scenario_info=info)
+
+
+def tune_main(argv: list[str] | None = None) -> int:
+    """Entry point of `cfc-tune`. Returns the exit code (0 verified, 3 not verified, 2 bad input, 130 Ctrl-C)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _tune_parser().parse_args(argv)
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        job = _build_job(args, argv)
+        check_feasible(job.scenario, job.scenario.t_final, job.settings.allow_infeasible)
+    except (ValueError, SeedError) as exc:  # ConfigError, ParamError, CFCError, InfeasibleScenarioError ...
+        return _fail(str(exc))
+    s = job.settings
+    _allow_recompiles(s.compile)
+    bar = Progress(s.iterations, label="tune", enabled=not args.no_progress)
+    origin = (f"--start {args.start}" if args.start else "the [start] of --config" if job.space.start is not
+              job.scenario.paper_gains else "the paper gains")
+    print(f"cfc-tune: {job.scenario.name}, tuning {','.join(job.space.tune)} "
+          f"({job.space.dim} parameters) from {origin}; "
+          f"{s.iterations} iterations x {s.paths} paths of {minibatch_horizon(job.scenario, s)[0]:g} s; "
+          f"checks {s.check_paths} paths, verification {job.verification.paths} paths of "
+          f"{job.scenario.t_final:g} s (dt {job.scenario.dt:g}); output {job.out}", file=sys.stderr)
+
+    def progress(record: dict[str, Any], state: dict[str, Any]) -> None:
+        best = record.get("best_verified_score")
+        info = (f"cost {record['cost']:.4g} viol {record['violation_fraction']:.3f} "
+                f"best verified {'-' if best is None else f'{best:.4g}'}")
+        bar.update(record["iteration"], info)
+
+    phase_bars: dict[str, Progress] = {}
+
+    def phase(name: str, done: int, total: int) -> None:
+        if name not in phase_bars:
+            phase_bars[name] = Progress(total, label=name, enabled=not args.no_progress)
+        phase_bars[name].update(done)
+
+    try:
+        res = run_job(job, resume=args.resume, progress=progress, phase_progress=phase)
+    except TuningInterrupted as exc:
+        bar.close()
+        print(f"\ninterrupted after iteration {exc.iteration}; checkpoint saved to {exc.checkpoint}.\n"
+              f"continue with: {shlex.join(['cfc-tune', *[a for a in argv if a != '--resume'], '--resume'])}",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (RunError, ParamError, ConfigError) as exc:
+        return _fail(str(exc))
+    payload = res.payload
+    print(res.table)
+    print()
+    print(payload["gains_table"])
+    print()
+    print(("VERIFIED: " if payload["verified"] else "NOT VERIFIED: ") + payload["verification"]["reason"]
+          + f" [returned: {payload['selected']}]")
+    print(f"wrote {job.out / 'gains.json'}, {job.out / 'history.csv'}, {job.out / 'report.txt'}")
+    if args.plots:
+        from .plots import plot_history, plot_trajectories
+        from .seeds import seed_for
+
+        refs = {"returned": Gains.from_dict(payload["gains"]), **job.references}
+        plot_trajectories(job.scenario, refs, job.out / "trajectories.png", paths=3,
+                          seed=seed_for(job.settings.seed, "verify", 99_999))
+        if payload["history"]:
+            plot_history(payload["history"], job.out / "history.png")
+        print(f"wrote {job.out / 'trajectories.png'}, {job.out / 'history.png'}")
+    return res.exit_code
+
+
+# ---------------------------------------------------------------------------- cfc-verify
+def _verify_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cfc-verify", description="Verify gains on held-out noise: count violating paths and give the "
+                "one-sided Clopper-Pearson upper bound on the violation probability.")
+    p.add_argument("gains", type=Path, help="a gains JSON file (a cfc-tune gains.json, or {c, a, gamma, sigma, zeta})")
+    _scenario_args(p)
+    p.add_argument("--paths", type=int, help="paths (default 3000)")
+    p.add_argument("--batch", type=int, help="paths per simulate call (default 1000)")
+    p.add_argument("--level", type=float, help="required bound (default 1e-3)")
+    p.add_argument("--confidence", type=float, help="confidence of the bound (default 0.95)")
+    p.add_argument("--dtype", choices=("float64", "float32"))
+    p.add_argument("--bridge", action="store_true", help="also estimate between-step crossings (Brownian bridge)")
+    p.add_argument("--early-stop", action="store_true", help="stop once the bound can no longer reach the level")
+    p.add_argument("--compare-paper", action="store_true", help="run the paper gains on the same noise, print a table")
+    p.add_argument("--json", type=Path, help="write the report(s) to this JSON file")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def verify_main(argv: list[str] | None = None) -> int:
+    """Entry point of `cfc-verify`. Returns 0 verified, 3 not verified, 2 bad input, 130 Ctrl-C."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _verify_parser().parse_args(argv)
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        cfg = load_config(args.config) if args.config else None
+        scenario, _ = _resolve_scenario(args, cfg)
+        gains, meta = _load_gains_file(args.gains)
+        seed = args.seed if args.seed is not None else 0
+        flags = dict(paths=args.paths, batch=args.batch, level=args.level, confidence=args.confidence,
+                     dtype=args.dtype, seed=seed, brownian_bridge=True if args.bridge else None,
+                     early_stop=True if args.early_stop else None,
+                     allow_infeasible=True if args.allow_infeasible else None,
+                     compile=True if args.compile is None else args.compile)
+        vs = _settings(VerificationSettings, cfg.verify if cfg else {}, flags, "verification settings")
+        vs = dataclasses.replace(vs, t_final=scenario.t_final, dt=scenario.dt)
+        # Honesty check: these seeds must not be among the ones the gains were tuned on.
+        tuned = (meta.get("seeds") or {}).get("tune") if isinstance(meta.get("seeds"), dict) else None
+        if tuned:
+            lo, hi = tuned
+            clash = [s for s in vs.seeds() if lo <= s < hi]
+            if clash:
+                raise ConfigError(f"verification seeds {clash[:3]} were used for tuning these gains; use another --seed")
+        file_scenario = meta.get("scenario", {}).get("name") if isinstance(meta.get("scenario"), dict) else None
+        if file_scenario and file_scenario != scenario.name:
+            print(f"note: {args.gains} was made for scenario {file_scenario!r}; verifying on {scenario.name!r}",
+                  file=sys.stderr)
+        check_feasible(scenario, scenario.t_final, vs.allow_infeasible)
+    except (ValueError, SeedError) as exc:
+        return _fail(str(exc))
+    _allow_recompiles(vs.compile)
+    cands = {"gains": gains}
+    if args.compare_paper:
+        if scenario.paper_gains is None:
+            return _fail(f"--compare-paper: scenario {scenario.name!r} has no paper gains")
+        cands["paper"] = scenario.paper_gains
+    bar = Progress(vs.paths, label="verify", enabled=not args.no_progress)
+    print(f"cfc-verify: {args.gains} on {scenario.name}, {vs.paths} paths of {scenario.t_final:g} s "
+          f"(dt {scenario.dt:g}, {vs.dtype}), seed {seed}", file=sys.stderr)
+    try:
+        reports = verify_population(scenario, list(cands.values()), vs, progress=lambda d, t: bar.update(d))
+    except KeyboardInterrupt:
+        bar.close()
+        print("\ninterrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except ValueError as exc:
+        return _fail(str(exc))
+    by_name = dict(zip(cands, reports, strict=True))
+    rep = by_name["gains"]
+    print(comparison_table(by_name))
+    print()
+    print(rep.line())
+    if rep.bridge_expected_extra is not None:
+        print(f"Brownian bridge: about {rep.bridge_expected_extra:.3g} more paths may cross between steps "
+              "(SPEC §6 counts violations at the steps)")
+    if args.json:
+        write_json(args.json, {"scenario": scenario.name, "gains_file": str(args.gains),
+                               "command": shlex.join(["cfc-verify", *argv]),
+                               "reports": {k: r.to_dict() for k, r in by_name.items()}})
+    return EXIT_VERIFIED if rep.verified else EXIT_NOT_VERIFIED
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(tune_main())

@@ -1,0 +1,407 @@
+"""TOML configuration: a scenario (a preset or your own plant) and the tuner's settings.
+
+Read with `load_config(path)`. Every section is optional; unknown keys are errors (typos
+would otherwise be silently ignored). Errors name the file, the key, the value and a fix.
+
+    [scenario]                     # either a preset ...
+    preset = "paper-example-2"
+    preset_options = { kc3_offset = 4.5 }   # keyword arguments of the preset function
+    t_final = 30.0                 # optional overrides: t_final, dt, name, allow_infeasible
+
+    [scenario]                     # ... or a custom scenario
+    name = "my-plant"
+    t_final = 20.0
+    dt = 1e-3
+    filter = "levant"              # "levant" (eq. 13, default), "implicit" or "first-order"
+    filter_tau = 0.02              # first-order filter only
+    allow_infeasible = false
+    [scenario.plant]
+    drift = "my_package.plants:drift"        # "module:function", or "file.py:function"
+    diffusion = "my_package.plants:diffusion"  # (a .py path is relative to this file)
+    n = 2
+    r = 1
+    [scenario.reference]           # x_d(t) = offset + Σ_k amplitude_k sin(omega_k t + phase_k)
+    offset = 0.0
+    amplitude = [0.5]
+    omega = [1.0]
+    [scenario.kc]                  # per channel i: kc_i(t) = offset_i + Σ_k amplitude_ik sin(omega_ik t + phase_ik)
+    offset = [2.0, 3.0]            # n values
+    amplitude = [0.2, 0.5]         # n values (one sine each) or n lists (several sines each)
+    omega = [1.0, 1.0]
+    [scenario.kb]                  # the same form; the barrier bounds on ξ_i
+    [scenario.dead_zone]           # eq. (2)
+    c_r = 0.4
+    c_l = -0.5
+    m_r = 1.0
+    m_l = 1.0
+    [scenario.initial]             # x, theta, r (n values); w, zeta2 (n-1 values, default 0)
+    x = [0.0, 0.0]
+    theta = [0.1, 0.1]
+    r = [0.0, 0.0]
+    [scenario.options]             # kb_rate_sign (+1 derived, -1 printed), m_hat
+    m_hat = 1.0
+
+    [start]                        # start gains (default: the scenario's paper gains)
+    c = [3.0, 3.0]
+    a = 2.0                        # a scalar is used for every channel
+    gamma = 1.0
+    sigma = 0.1
+    zeta = 20.0
+
+    [tune]                         # tuner settings (TunerSettings names) and:
+    gains = ["c", "zeta"]          # which gains are tuned (default: c, a, gamma, sigma, zeta)
+    c_min = 1.5
+    iterations = 40
+    paths = 128
+    horizon = 5.0
+
+    [box]                          # search box of gain - floor, per gain: [lo, hi]
+    gamma = [1e-2, 1e6]
+
+    [cost]                         # CostWeights names
+    [verify]                       # VerificationSettings names (paths, batch, level, confidence, ...)
+    [baseline]
+    random_search = 100            # candidates of the random-search baseline (0: none)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import importlib.util
+import inspect
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomllib
+import torch
+
+import cfc_torch
+from cfc_torch import (
+    ControllerOptions,
+    DeadZone,
+    FirstOrderFilter,
+    Gains,
+    ImplicitLevantFilter,
+    InitialState,
+    LevantFilter,
+    Plant,
+    Scenario,
+    SumOfSines,
+)
+
+from .cost import CostWeights
+from .optimise import TunerSettings
+from .params import GAIN_NAMES
+from .verify import VerificationSettings
+
+__all__ = ["Config", "ConfigError", "import_callable", "load_config", "parse_config", "preset_scenario"]
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message names the file, the key, the value and the fix."""
+
+
+@dataclass
+class Config:
+    """A parsed configuration file.
+
+    Attributes:
+        scenario: the scenario, or None if the file has no [scenario] (the CLI's --preset gives it).
+        start: start gains, or None (the scenario's paper gains).
+        tune: names of the tuned gains, or None (the default).
+        c_min: floor of c, or None (1.5).
+        tuner, cost, verify: keyword overrides for TunerSettings, CostWeights, VerificationSettings.
+        box: search-box overrides.
+        random_search: candidates of the baseline, or None.
+        path: the file.
+    """
+
+    scenario: Scenario | None = None
+    start: Gains | None = None
+    tune: list[str] | None = None
+    c_min: float | None = None
+    tuner: dict[str, Any] = field(default_factory=dict)
+    cost: dict[str, Any] = field(default_factory=dict)
+    verify: dict[str, Any] = field(default_factory=dict)
+    box: dict[str, Any] = field(default_factory=dict)
+    random_search: int | None = None
+    path: str | None = None
+
+
+def _err(where: str, key: str, value: Any, fix: str) -> ConfigError:
+    return ConfigError(f"{where}: {key} = {value!r}: {fix}")
+
+
+def _check_keys(where: str, table: dict[str, Any], section: str, allowed: set[str]) -> None:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: [{section}] has unknown key(s) {unknown}; allowed: {', '.join(sorted(allowed))}")
+
+
+def import_callable(spec: str, *, base: Path | None = None, where: str = "config", key: str = "callable"):
+    """'package.module:function', 'package.module.function' or 'file.py:function' -> the callable.
+
+    A .py path is taken relative to `base` (the config file's folder) unless absolute.
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise _err(where, key, spec, "give a dotted path 'package.module:function' or 'file.py:function'")
+    if ":" in spec:
+        mod_name, attr = spec.rsplit(":", 1)
+    elif "." in spec:
+        mod_name, attr = spec.rsplit(".", 1)
+    else:
+        raise _err(where, key, spec, "give 'package.module:function' (a module and a function name)")
+    try:
+        if mod_name.endswith(".py"):
+            file = Path(mod_name)
+            if not file.is_absolute() and base is not None:
+                file = base / file
+            if not file.is_file():
+                raise _err(where, key, spec, f"the file {file} does not exist; give a path relative to the config file")
+            name = f"_cfc_config_{file.stem}_{abs(hash(str(file.resolve())))}"
+            module = sys.modules.get(name)
+            if module is None:
+                loader_spec = importlib.util.spec_from_file_location(name, file)
+                module = importlib.util.module_from_spec(loader_spec)
+                sys.modules[name] = module
+                loader_spec.loader.exec_module(module)
+        else:
+            module = importlib.import_module(mod_name)
+    except ConfigError:
+        raise
+    except Exception as exc:  # a user module: report what failed
+        raise _err(where, key, spec, f"importing {mod_name!r} failed ({type(exc).__name__}: {exc}); check the module "
+                   "path (is the package installed or on PYTHONPATH?)") from exc
+    fn = getattr(module, attr, None)
+    if fn is None or not callable(fn):
+        raise _err(where, key, spec, f"module {mod_name!r} has no callable {attr!r}")
+    return fn
+
+
+def _floats(where: str, key: str, value: Any, *, n: int | None = None, allow_nested: bool = False) -> Any:
+    """A number, a list of numbers, or (allow_nested) a list of lists -> floats, checked."""
+    def num(v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise _err(where, key, value, "give finite numbers")
+        return float(v)
+
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        out: Any = [num(value)] * (n or 1)
+    elif isinstance(value, list):
+        if allow_nested and value and all(isinstance(v, list) for v in value):
+            out = [[num(x) for x in v] for v in value]
+            if len({len(v) for v in out}) != 1:
+                raise _err(where, key, value, "give lists of equal length (K sine terms per channel)")
+        else:
+            out = [num(v) for v in value]
+    else:
+        raise _err(where, key, value, "give a number or a list of numbers")
+    if n is not None and len(out) != n:
+        raise _err(where, key, value, f"give {n} values (one per channel), or one number for all")
+    return out
+
+
+def _sines(where: str, section: str, table: Any, n: int) -> SumOfSines:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [{section}] must be a table with offset, amplitude, omega (and phase)")
+    _check_keys(where, table, section, {"offset", "amplitude", "omega", "phase"})
+    if "offset" not in table:
+        raise ConfigError(f"{where}: [{section}] needs offset (and amplitude, omega for time-varying signals)")
+    off = _floats(where, f"[{section}].offset", table["offset"], n=n)
+    terms = {}
+    for key in ("amplitude", "omega", "phase"):
+        raw = table.get(key, 0.0)
+        vals = _floats(where, f"[{section}].{key}", raw, n=n if not isinstance(raw, list) else None, allow_nested=True)
+        if vals and isinstance(vals[0], list):
+            if len(vals) != n:
+                raise _err(where, f"[{section}].{key}", raw, f"give {n} lists (one per channel)")
+        else:
+            if n == 1 and len(vals) != 1:
+                vals = [vals]  # the reference: one channel, several sine terms
+            elif len(vals) != n:
+                raise _err(where, f"[{section}].{key}", raw, f"give {n} values (one per channel)")
+            else:
+                vals = [[v] for v in vals]
+        terms[key] = vals
+    ks = {len(v[0]) for v in terms.values()}
+    if len(ks) != 1:
+        # broadcast a single-term phase (default 0) to K terms
+        k = max(ks)
+        for key, vals in terms.items():
+            if len(vals[0]) == 1 and k > 1:
+                terms[key] = [v * k for v in vals]
+        if len({len(v[0]) for v in terms.values()}) != 1:
+            raise ConfigError(f"{where}: [{section}] amplitude, omega and phase disagree on the number of sine terms")
+    try:
+        return SumOfSines(offset=off, amplitude=terms["amplitude"], omega=terms["omega"], phase=terms["phase"])
+    except cfc_torch.CFCError as exc:
+        raise ConfigError(f"{where}: [{section}]: {exc}") from exc
+
+
+def preset_scenario(name: str, options: dict[str, Any] | None = None, *, where: str = "--preset") -> Scenario:
+    """A preset by CLI name (cfc_torch.presets.PRESETS), with keyword options."""
+    presets = cfc_torch.presets.PRESETS
+    if name not in presets:
+        raise _err(where, "preset", name, f"choose one of {', '.join(sorted(presets))}")
+    fn = presets[name]
+    options = dict(options or {})
+    params = inspect.signature(fn).parameters
+    bad = sorted(set(options) - set(params))
+    if bad:
+        raise _err(where, "preset_options", options,
+                   f"{name} takes {', '.join(params) or 'no options'}; unknown {bad}")
+    try:
+        return fn(**options)
+    except (TypeError, ValueError) as exc:
+        raise _err(where, "preset_options", options, str(exc)) from exc
+
+
+def _scenario(where: str, table: dict[str, Any], base: Path) -> Scenario:
+    overrides = {"t_final", "dt", "name", "allow_infeasible"}
+    if "preset" in table:
+        _check_keys(where, table, "scenario", {"preset", "preset_options"} | overrides)
+        opts = table.get("preset_options", {})
+        if not isinstance(opts, dict):
+            raise _err(where, "[scenario].preset_options", opts, "give a table, e.g. { kc3_offset = 4.5 }")
+        sc = preset_scenario(table["preset"], opts, where=where)
+        kw = {k: table[k] for k in overrides if k in table}
+        try:
+            return dataclasses.replace(sc, **kw) if kw else sc
+        except cfc_torch.CFCError as exc:
+            raise ConfigError(f"{where}: [scenario]: {exc}") from exc
+    allowed = {"plant", "reference", "kc", "kb", "dead_zone", "initial", "options", "filter", "filter_tau"} | overrides
+    _check_keys(where, table, "scenario", allowed)
+    for key in ("plant", "reference", "kc", "kb", "dead_zone", "initial"):
+        if key not in table:
+            raise ConfigError(f"{where}: [scenario] needs [scenario.{key}] (or preset = \"paper-example-1\")")
+    pl = table["plant"]
+    _check_keys(where, pl, "scenario.plant", {"drift", "diffusion", "n", "r", "name"})
+    for key in ("drift", "diffusion", "n"):
+        if key not in pl:
+            raise ConfigError(f"{where}: [scenario.plant] needs {key}")
+    n = pl["n"]
+    if not (isinstance(n, int) and not isinstance(n, bool) and n >= 2):
+        raise _err(where, "[scenario.plant].n", n, "give the number of states, an int >= 2")
+    try:
+        plant = Plant(
+            drift=import_callable(pl["drift"], base=base, where=where, key="[scenario.plant].drift"),
+            diffusion=import_callable(pl["diffusion"], base=base, where=where, key="[scenario.plant].diffusion"),
+            n=n, r=pl.get("r", 1), name=pl.get("name", table.get("name", "plant")),
+        )
+    except cfc_torch.CFCError as exc:
+        raise ConfigError(f"{where}: [scenario.plant]: {exc}") from exc
+    dz = table["dead_zone"]
+    _check_keys(where, dz, "scenario.dead_zone", {"c_r", "c_l", "m_r", "m_l"})
+    ini = table["initial"]
+    _check_keys(where, ini, "scenario.initial", {"x", "theta", "r", "w", "zeta2"})
+    for key in ("x", "theta", "r"):
+        if key not in ini:
+            raise ConfigError(f"{where}: [scenario.initial] needs {key} ({n} values)")
+    filt = table.get("filter", "levant")
+    filters = {"levant": LevantFilter, "implicit": ImplicitLevantFilter, "first-order": FirstOrderFilter}
+    if filt not in filters:
+        raise _err(where, "[scenario].filter", filt, f"choose one of {', '.join(filters)}")
+    opts = table.get("options", {})
+    _check_keys(where, opts, "scenario.options", {"kb_rate_sign", "m_hat"})
+    try:
+        kw: dict[str, Any] = dict(
+            plant=plant,
+            reference=_sines(where, "scenario.reference", table["reference"], 1),
+            kc=_sines(where, "scenario.kc", table["kc"], n),
+            kb=_sines(where, "scenario.kb", table["kb"], n),
+            dead_zone=DeadZone(**{k: float(v) for k, v in dz.items()}) if len(dz) == 4 else None,
+            initial=InitialState(**{k: _floats(where, f"[scenario.initial].{k}", v,
+                                               n=n - 1 if k in ("w", "zeta2") else n) for k, v in ini.items()}),
+            command_filter=(FirstOrderFilter(tau=float(table.get("filter_tau", 0.02))) if filt == "first-order"
+                            else filters[filt]()),
+            options=ControllerOptions(**opts),
+            name=table.get("name", "custom"),
+        )
+        if kw["dead_zone"] is None:
+            raise ConfigError(f"{where}: [scenario.dead_zone] needs c_r, c_l, m_r and m_l")
+        for key in ("t_final", "dt", "allow_infeasible"):
+            if key in table:
+                kw[key] = table[key]
+        return Scenario(**kw)
+    except cfc_torch.CFCError as exc:
+        raise ConfigError(f"{where}: [scenario]: {exc}") from exc
+    except TypeError as exc:
+        raise ConfigError(f"{where}: [scenario]: {exc}") from exc
+
+
+def _gains(where: str, table: dict[str, Any]) -> Gains:
+    _check_keys(where, table, "start", {"c", "a", "gamma", "sigma", "zeta", "zeta_m"})
+    missing = [k for k in ("c", "a", "gamma", "sigma", "zeta") if k not in table]
+    if missing:
+        raise ConfigError(f"{where}: [start] lacks {missing}; give c, a, gamma, sigma, zeta (zeta_m optional)")
+    try:
+        return Gains(**{k: torch.tensor(v, dtype=torch.float64) for k, v in table.items()})
+    except (cfc_torch.CFCError, TypeError, RuntimeError) as exc:
+        raise ConfigError(f"{where}: [start]: {exc}") from exc
+
+
+def _settings_table(where: str, table: Any, section: str, cls: type, extra: set[str] = frozenset()) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [{section}] must be a table")
+    names = {f.name for f in dataclasses.fields(cls)} | set(extra)
+    _check_keys(where, table, section, names)
+    return dict(table)
+
+
+def parse_config(data: dict[str, Any], *, where: str = "config", base: Path | None = None) -> Config:
+    """A parsed TOML document -> Config (see the module docstring for the keys)."""
+    base = Path(".") if base is None else base
+    _check_keys(where, data, "top level", {"scenario", "start", "tune", "box", "cost", "verify", "baseline"})
+    cfg = Config(path=where)
+    if "scenario" in data:
+        cfg.scenario = _scenario(where, data["scenario"], base)
+    if "start" in data:
+        cfg.start = _gains(where, data["start"])
+    tune = _settings_table(where, data.get("tune", {}), "tune", TunerSettings, {"gains", "c_min"})
+    if "gains" in tune:
+        g = tune.pop("gains")
+        cfg.tune = [g] if isinstance(g, str) else list(g)
+    if "c_min" in tune:
+        cfg.c_min = tune.pop("c_min")
+    cfg.tuner = tune
+    cfg.cost = _settings_table(where, data.get("cost", {}), "cost", CostWeights)
+    cfg.verify = _settings_table(where, data.get("verify", {}), "verify", VerificationSettings)
+    box = data.get("box", {})
+    if not isinstance(box, dict):
+        raise ConfigError(f"{where}: [box] must be a table of gain = [lo, hi]")
+    for name, lohi in box.items():
+        if name not in GAIN_NAMES:
+            raise _err(where, f"[box].{name}", lohi, f"unknown gain; choose from {', '.join(GAIN_NAMES)}")
+        ok = (isinstance(lohi, list) and len(lohi) == 2
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in lohi)
+              and 0 < lohi[0] < lohi[1] < math.inf)
+        if not ok:
+            raise _err(where, f"[box].{name}", lohi, "give [lo, hi] with 0 < lo < hi (bounds on gain - floor)")
+    cfg.box = dict(box)
+    baseline = data.get("baseline", {})
+    _check_keys(where, baseline, "baseline", {"random_search"})
+    if "random_search" in baseline:
+        rs = baseline["random_search"]
+        if not (isinstance(rs, int) and not isinstance(rs, bool) and rs >= 0):
+            raise _err(where, "[baseline].random_search", rs, "give the number of candidates, an int >= 0")
+        cfg.random_search = rs
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and parse a TOML configuration file."""
+    path = Path(path)
+    where = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read the config file ({exc.strerror}); check the path") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML ({exc})") from exc
+    return parse_config(data, where=where, base=path.parent)

@@ -1,0 +1,73 @@
+"""The tuned-versus-paper table: candidates side by side on the same held-out noise (SPEC §6 names)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from .verify import VerificationReport
+
+__all__ = ["comparison_table", "gains_table"]
+
+
+def _fmt(v: float) -> str:
+    if v == 0:
+        return "0"
+    if abs(v) >= 1e4 or abs(v) < 1e-3:
+        return f"{v:.3g}"
+    return f"{v:.4g}" if abs(v) < 10 else f"{v:.1f}"
+
+
+def comparison_table(reports: Mapping[str, VerificationReport]) -> str:
+    """A plain-text table, one column per candidate (e.g. paper, tuned, random search).
+
+    Rows: rms_e, rms_e_late, max |e|, violating paths, violation fraction with its one-sided
+    Clopper-Pearson upper bound, rms u, failed fraction, verified. Every column ran on the same
+    noise seeds (listed under the table).
+    """
+    names = list(reports)
+    first = next(iter(reports.values()))
+    conf = f"{100 * first.confidence:g}%"
+    rows = [
+        ("rms_e", [_fmt(r.metrics["rms_e"]) for r in reports.values()]),
+        ("rms_e_late", [_fmt(r.metrics["rms_e_late"]) for r in reports.values()]),
+        ("max |e|", [_fmt(r.metrics["max_abs_e"]) for r in reports.values()]),
+        ("violating paths", [f"{r.violations}/{r.paths}" for r in reports.values()]),
+        ("violation fraction", [_fmt(r.violation_fraction) for r in reports.values()]),
+        (f"  {conf} upper bound", [_fmt(r.upper) for r in reports.values()]),
+        ("rms u", [_fmt(r.metrics["rms_u"]) for r in reports.values()]),
+        ("failed fraction", [_fmt(r.metrics["failed_fraction"]) for r in reports.values()]),
+        (f"verified (bound <= {first.level:g})", ["yes" if r.verified else "no" for r in reports.values()]),
+    ]
+    w0 = max(len(r[0]) for r in rows)
+    widths = [max(len(n), *(len(r[1][i]) for r in rows)) for i, n in enumerate(names)]
+    lines = [" " * w0 + "  " + "  ".join(n.rjust(w) for n, w in zip(names, widths, strict=True))]
+    lines.append("-" * len(lines[0]))
+    for label, vals in rows:
+        lines.append(label.ljust(w0) + "  " + "  ".join(v.rjust(w) for v, w in zip(vals, widths, strict=True)))
+    seeds = first.seeds
+    seed_txt = f"{seeds[0]}..{seeds[-1]}" if len(seeds) > 1 else str(seeds[0]) if seeds else "-"
+    lines.append(
+        f"same held-out noise for every column: {first.paths} paths of {first.t_final:g} s, dt = {first.dt:g}, "
+        f"{first.dtype}, seeds {seed_txt} ({first.batch} paths each)"
+    )
+    return "\n".join(lines)
+
+
+def gains_table(gains: Mapping[str, Mapping[str, object]]) -> str:
+    """Gains side by side: {name: Gains.to_dict()} -> text."""
+    names = list(gains)
+    keys = ["c", "a", "gamma", "sigma", "zeta", "zeta_m"]
+
+    def show(v: object) -> str:
+        if v is None:
+            return "default"
+        if isinstance(v, list):
+            return "[" + ", ".join(_fmt(float(x)) for x in v) + "]"
+        return _fmt(float(v))  # type: ignore[arg-type]
+
+    cells = {n: [show(gains[n].get(k)) for k in keys] for n in names}
+    widths = [max(len(n), *(len(c) for c in cells[n])) for n in names]
+    lines = ["gain    " + "  ".join(n.rjust(w) for n, w in zip(names, widths, strict=True))]
+    for i, k in enumerate(keys):
+        lines.append(k.ljust(8) + "  ".join(cells[n][i].rjust(w) for n, w in zip(names, widths, strict=True)))
+    return "\n".join(lines)
