@@ -159,4 +159,5 @@ def test_failed_checks_widen_the_safety_margin(ex1):
     assert [h["check_passed"] for h in res.history] == [False, False]
     assert [h["barrier_onset"] for h in res.history] == pytest.approx([0.8, 0.7])
     assert res.state["barrier_onset"] == pytest.approx(0.65)  # floored
+    assert [h["penalty_scale"] for h in res.history] == [1.0, 2.0] and res.state["penalty_scale"] == 4.0
     assert not res.passed_check

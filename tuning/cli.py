@@ -175,13 +175,12 @@ def _allow_recompiles(enabled: bool) -> None:
         return
     try:
         import torch._dynamo
-
-        cfg = torch._dynamo.config
-        for name in ("recompile_limit", "cache_size_limit"):
-            if hasattr(cfg, name):
-                setattr(cfg, name, max(64, getattr(cfg, name)))
-    except Exception:  # an old or absent dynamo: nothing to raise
-        pass
+    except ImportError:  # no dynamo: nothing compiles, nothing to raise
+        return
+    cfg = torch._dynamo.config
+    for name in ("recompile_limit", "cache_size_limit"):
+        if hasattr(cfg, name):
+            setattr(cfg, name, max(64, getattr(cfg, name)))
 
 
 def _fail(msg: str) -> int:

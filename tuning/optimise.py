@@ -103,13 +103,16 @@ class TunerSettings:
             against -7.5 .. -8.8, so pure autodiff walked ζ down into unsafe gains. For c_1
             the two agree in sign (6.8 against 10.4). Cost: 2 forward passes (no graph) per
             entry, run as one population.
-        margin_step, margin_floor: the safety margin adapts to the checks. The cost's margin
-            terms start at the fraction q0 of each bound (CostWeights.barrier_onset, 0.8); every
-            check that sees a violating path lowers q0 by margin_step (not below margin_floor),
-            so the optimiser keeps more distance from the bounds than the minibatch alone asks
-            for. Violations are rare tail events (on example 1 the median path peak is ~0.55 of
-            kc_3 where 1 path in 1,000 crosses it), which 256 short paths cannot see; the
-            full-horizon checks can. margin_step = 0 keeps q0 fixed.
+        margin_step, margin_floor, penalty_growth, penalty_cap: the safety margin adapts to the
+            checks (a penalty method driven by the full-horizon checks). Every check that sees a
+            violating path lowers the onset q0 of the margin terms by margin_step (not below
+            margin_floor) and multiplies the weights of the margin terms (barrier and peak) by
+            penalty_growth (up to penalty_cap times CostWeights'), so the optimiser keeps more
+            distance from the bounds than the minibatch alone asks for. Violations are rare tail
+            events (on example 1 the median path peak is ~0.55 of kc_3 where 1 path in 1,000
+            crosses it) that 256 short paths cannot see, and lowering q0 alone was measured too
+            weak (the cost at the bound stays 1 per channel): c_1 stalled at 2.5 with 2-3
+            violations per 1,000 checked paths. margin_step = 0 and penalty_growth = 1 turn it off.
     """
 
     iterations: int = 40
@@ -120,7 +123,7 @@ class TunerSettings:
     optimizer: str = "adam"
     lr: float = 0.1
     lr_schedule: str = "cosine"
-    lr_final: float = 0.1
+    lr_final: float = 0.3
     warmup: int = 0
     grad_clip: float | None = 1.0
     noise: str = "fresh"
@@ -134,7 +137,9 @@ class TunerSettings:
     zeroth_order: tuple[str, ...] = ("zeta", "zeta_m")
     fd_step: float = 0.05
     margin_step: float = 0.05
-    margin_floor: float = 0.5
+    margin_floor: float = 0.6
+    penalty_growth: float = 2.0
+    penalty_cap: float = 64.0
 
     def __post_init__(self) -> None:
         def pos_int(name: str, allow_zero: bool = False) -> None:
@@ -171,6 +176,9 @@ class TunerSettings:
             raise ValueError(f"TunerSettings.zeroth_order = {self.zeroth_order!r}: unknown gain(s) {bad}; "
                              f"choose from {', '.join(GAIN_NAMES)} (or none)")
         object.__setattr__(self, "zeroth_order", zo)
+        if not (1.0 <= self.penalty_growth and 1.0 <= self.penalty_cap < math.inf):
+            raise ValueError(f"TunerSettings.penalty_growth = {self.penalty_growth!r}, penalty_cap = "
+                             f"{self.penalty_cap!r}; give factors >= 1 (1: no growth)")
         if not (0.0 <= self.margin_step < 1.0 and 0.0 <= self.margin_floor < 1.0):
             raise ValueError(f"TunerSettings.margin_step = {self.margin_step!r}, margin_floor = {self.margin_floor!r}; "
                              "give fractions in [0, 1)")
@@ -298,6 +306,7 @@ def _new_state(space: GainSpace, settings: TunerSettings, weights: CostWeights) 
         "best": None,  # {"theta", "iteration", check entry...}
         "start_check": None,
         "barrier_onset": weights.barrier_onset,  # q0, lowered by failed checks (margin_step)
+        "penalty_scale": 1.0,  # times the barrier and peak weights, grown by failed checks
         "ema": None,
         "ema_best": None,
         "stale": 0,
@@ -401,7 +410,8 @@ def tune(
                 group["lr"] = lr
             opt.zero_grad(set_to_none=True)
             gains = space.to_gains(theta)
-            w_it = replace(w, barrier_onset=state["barrier_onset"])
+            scale = state.get("penalty_scale", 1.0)
+            w_it = replace(w, barrier_onset=state["barrier_onset"], barrier=w.barrier * scale, peak=w.peak * scale)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ScenarioWarning)  # refused or overridden above
                 res = cfc_torch.simulate(scenario, gains, t_final=horizon, dt=dt, n_paths=s.paths, seed=noise_seed,
@@ -429,7 +439,7 @@ def tune(
                 gnorm = math.nan
                 opt.zero_grad(set_to_none=True)
             record: dict[str, Any] = {"iteration": it + 1, "noise_seed": noise_seed, "lr": lr,
-                                      "barrier_onset": w_it.barrier_onset}
+                                      "barrier_onset": w_it.barrier_onset, "penalty_scale": scale}
             record.update(cv.summary())
             record["grad_norm"] = gnorm
             record["step_skipped"] = not finite
@@ -446,6 +456,7 @@ def tune(
                                      "source": f"iteration {it + 1}"}
                 if entry["violations"] > 0:
                     state["barrier_onset"] = max(s.margin_floor, state["barrier_onset"] - s.margin_step)
+                    state["penalty_scale"] = min(s.penalty_cap, state.get("penalty_scale", 1.0) * s.penalty_growth)
             best = state["best"]
             record["best_verified_score"] = best["score"] if best is not None and best["passed"] else None
             record["best_iteration"] = best["iteration"] if best is not None else None

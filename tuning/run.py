@@ -35,7 +35,7 @@ from .params import GainSpace
 from .random_search import random_search
 from .report import comparison_table, gains_table
 from .seeds import role_range
-from .verify import VerificationReport, VerificationSettings
+from .verify import VerificationSettings
 
 __all__ = [
     "EXIT_BAD_INPUT",
