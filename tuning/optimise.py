@@ -261,15 +261,21 @@ def check_candidates(scenario: Scenario, candidates: list[Gains], *, settings: T
 def check_entry(report: VerificationReport, weights: CostWeights) -> dict[str, Any]:
     return {"violations": report.violations, "paths": report.paths, "score": report_score(report, weights),
             "passed": report.violations == 0 and not report.warnings, "rms_e_late": report.metrics["rms_e_late"],
+            "peak": max(report.metrics["peak_x"] + report.metrics["peak_xi"]),
             "first_violation_s": report.metrics["first_violation_s"]}
 
 
 def better(entry: dict[str, Any], best: dict[str, Any] | None) -> bool:
-    """Passing beats failing; then fewer violations; then a lower score."""
+    """Passing beats failing. Among passing candidates the lower performance score wins; among
+    failing ones fewer violations, then the larger margin (lower worst peak |x|/kc, |ξ|/kb over
+    the check paths): the candidate most likely to pass the held-out verification."""
     if best is None:
         return True
-    key = (not entry["passed"], entry["violations"], entry["score"])
-    return key < (not best["passed"], best["violations"], best["score"])
+    if entry["passed"] != best["passed"]:
+        return entry["passed"]
+    if entry["passed"]:
+        return entry["score"] < best["score"]
+    return (entry["violations"], entry.get("peak", 0.0)) < (best["violations"], best.get("peak", 0.0))
 
 
 def _finite_differences(scenario: Scenario, space: GainSpace, theta: torch.Tensor, index: list[int],
