@@ -117,8 +117,8 @@ def grad_case(M: int, T: float, dtype_name: str, engine: str, segment: int | Non
     }
 
 
-def _sub(args: list[str], threads: int) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+def _sub(args: list[str], threads: int, extra_env: dict[str, str] | None = None) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), **(extra_env or {}))
     out = subprocess.run([sys.executable, __file__, *args, "--threads", str(threads)], capture_output=True,
                          text=True, env=env)
     if out.returncode != 0:
@@ -140,7 +140,10 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     if a.grad_case:
         M, T, dt_name, engine, seg = a.grad_case
-        print(json.dumps(grad_case(int(M), float(T), dt_name, engine, None if seg == "none" else int(seg))))
+        r = grad_case(int(M), float(T), dt_name, engine, None if seg in ("none", "auto") else int(seg))
+        r["segment"] = seg if seg in ("none", "auto") else int(seg)
+        r["cpp_wrapper"] = os.environ.get("CFC_TORCH_CPP_WRAPPER", "1") != "0"
+        print(json.dumps(r))
         return
     if a.forward_case:
         M, steps, dt_name, _ = a.forward_case
@@ -180,14 +183,19 @@ def main() -> None:
         report["threads"].append({"threads": th, **r})
         print(f"threads={th}: compiled f64 4096 paths: {r.get('path_steps_per_s', float('nan')) / 1e6:.3f} M path-steps/s")
     T = 10.0 if quick else 30.0
-    cases = [(256, "float64", "compiled", 100), (256, "float32", "compiled", 100),
-             (1024, "float64", "compiled", 100), (1024, "float32", "compiled", 100)]
+    # (paths, dtype, engine, segment, C++ wrapper). "auto": every state kept when they fit in
+    # cfc_torch._adjoint.STORE_ALL_BYTES, else segments of 100 (the default); 100: always
+    # segments (the memory/time trade-off); cpp False: inductor's Python wrapper (the baseline).
+    cases = [(256, "float64", "compiled", "auto", True), (256, "float32", "compiled", "auto", True),
+             (256, "float64", "compiled", "100", True), (256, "float64", "compiled", "auto", False),
+             (1024, "float64", "compiled", "auto", True), (1024, "float32", "compiled", "auto", True)]
     if quick:
         cases = cases[:2]
     if a.only == "forward":
         cases = []
-    for M, dtn, eng, seg in cases:
-        r = _sub(["--grad-case", str(M), str(T), dtn, eng, str(seg)], a.threads)
+    for M, dtn, eng, seg, cpp in cases:
+        r = _sub(["--grad-case", str(M), str(T), dtn, eng, seg], a.threads,
+                 None if cpp else {"CFC_TORCH_CPP_WRAPPER": "0"})
         report["gradient"].append(r)
         _print_grad(r)
     # Eager autograd baseline over a short horizon (its 30 s cost is ~steps x this per-step time).
@@ -226,7 +234,8 @@ def _print_grad(r: dict) -> None:
     if "error" in r:
         print(f"gradient: error {r['error']}")
         return
-    print(f"gradient {r['paths']} paths, {r['horizon_s']} s, {r['dtype']}, {r['engine']}: total {r['gradient_s']:.1f} s "
+    how = f"segment {r.get('segment')}, {'C++' if r.get('cpp_wrapper', True) else 'Python'} wrapper"
+    print(f"gradient {r['paths']} paths, {r['horizon_s']} s, {r['dtype']}, {r['engine']} ({how}): total {r['gradient_s']:.1f} s "
           f"(forward {r['forward_s']:.1f} s, backward {r['backward_s']:.1f} s, bwd/fwd {r['backward_over_forward']:.2f}, "
           f"gradient/plain forward {r['gradient_over_plain_forward']:.2f}), peak RSS {r['peak_rss_gib']:.2f} GiB",
           flush=True)

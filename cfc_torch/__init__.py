@@ -30,5 +30,6 @@ from .simulate import ScenarioWarning as ScenarioWarning
 from .simulate import simulate as simulate
 from .stats import clopper_pearson_upper as clopper_pearson_upper
 from .stats import paths_needed as paths_needed
+from .stats import tail_exceedance as tail_exceedance
 
 __version__ = "0.1.0"

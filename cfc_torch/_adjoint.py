@@ -15,7 +15,13 @@ import torch
 from ._engine import Engine, pack_gains, pack_state, unpack_state
 from ._step import LoopState
 
-__all__ = ["rollout_with_adjoint"]
+__all__ = ["STORE_ALL_BYTES", "auto_segment", "rollout_with_adjoint"]
+
+#: Keep every step's state (segment = 1: the backward recomputes nothing) while the states
+#: of the whole rollout take at most this many bytes. Measured on the 2-core CPU, example 1,
+#: 256 paths, f64: backward 0.77-0.84 ms/step with segments of 100 against 0.56-0.61 ms/step
+#: storing all (the rollout's states then take ~2.3 GB for 30 s).
+STORE_ALL_BYTES = 3 * 2**30
 
 
 class _Rollout(torch.autograd.Function):
@@ -61,6 +67,12 @@ class _Rollout(torch.autograd.Function):
                     cot, acc = engine.vjp(S_k, Bm_k, sig[k], eps[k], G, cot, acc)
         ctx.checkpoints = ctx.G = None
         return None, None, None, None, None, cot, acc
+
+
+def auto_segment(state: LoopState, steps: int) -> int:
+    """1 (store every state) if the rollout's states fit in STORE_ALL_BYTES, else 100."""
+    per_step = sum(t.numel() * t.element_size() for t in state)
+    return 1 if per_step * steps <= STORE_ALL_BYTES else 100
 
 
 def rollout_with_adjoint(engine: Engine, state: LoopState, sig: torch.Tensor, eps: torch.Tensor,

@@ -88,6 +88,7 @@ class Engine:
     forward: Callable
     forward_record: Callable
     vjp: Callable
+    cpp_wrapper: bool = False
 
 
 def _make_pure(cfg: StepConfig):
@@ -120,18 +121,33 @@ _CACHE: dict[tuple, Engine] = {}
 _LOCK = threading.Lock()
 
 
-def get_engine(cfg: StepConfig, compile: bool) -> Engine:
+def cpp_wrapper_default() -> bool:
+    """Whether compiled engines use inductor's C++ wrapper (CFC_TORCH_CPP_WRAPPER=0 turns it off).
+
+    The Python wrapper that inductor generates around its kernels allocates every buffer and
+    view from Python (~80 calls per step here); the C++ wrapper does the same in C++. Measured
+    on the 2-core CPU, 1 thread, example 1: forward call 144 -> 85 us at 1 path, vjp 205 -> 129
+    us (benchmarks/bench.py reports the effect on whole rollouts).
+    """
+    return os.environ.get("CFC_TORCH_CPP_WRAPPER", "1") not in ("0", "false", "no")
+
+
+def get_engine(cfg: StepConfig, compile: bool, cpp_wrapper: bool | None = None) -> Engine:
     """The engine for this configuration; compiled ones are cached and shared."""
     if not compile or os.environ.get("CFC_TORCH_NO_COMPILE"):
         why = " (compile disabled by CFC_TORCH_NO_COMPILE)" if compile else ""
         return Engine(cfg, "eager" + why, *_make_pure(cfg))
-    key = (id(cfg.scenario), cfg.dt, cfg.barrier_onset, cfg.state_limit, cfg.brownian_bridge)
+    cpp = cpp_wrapper_default() if cpp_wrapper is None else cpp_wrapper
+    key = (id(cfg.scenario), cfg.dt, cfg.barrier_onset, cfg.state_limit, cfg.brownian_bridge, cpp)
     with _LOCK:
         eng = _CACHE.get(key)
         if eng is not None and eng.cfg.scenario is cfg.scenario:
             return eng
-        opts = dict(dynamic=False, fullgraph=True)
+        opts: dict = dict(dynamic=False, fullgraph=True)
+        if cpp:
+            opts["options"] = {"cpp_wrapper": True}
         eng = Engine(cfg, "compiled", *(torch.compile(fn, **opts) for fn in _make_pure(cfg)))
+        eng.cpp_wrapper = cpp
         _CACHE[key] = eng
         return eng
 

@@ -11,7 +11,7 @@ import torch.utils.checkpoint
 
 from ._errors import NoiseError, ScenarioError
 from ._step import SIG_COLUMNS, LoopState, Record, StepConfig, step
-from ._adjoint import rollout_with_adjoint
+from ._adjoint import auto_segment, rollout_with_adjoint
 from ._engine import eager_twin, get_engine, pack_gains, pack_state, unpack_state
 from .gains import Gains
 from .noise import BLOCK, NoiseStream
@@ -106,7 +106,10 @@ def simulate(
         state_limit: a state beyond this magnitude counts as a failure (keeps overflow out).
         brownian_bridge: also estimate crossings between grid points (Result.bridge_crossing).
         checkpoint_every: if set, wrap segments of this many steps in activation checkpointing
-            (memory O(steps/segment) for gradients, at about one extra forward).
+            (memory O(steps/segment) for gradients, at about one extra forward). None: on the
+            compiled gradient path, keep every step's state when they fit in
+            `cfc_torch._adjoint.STORE_ALL_BYTES` (3 GiB; no recomputation), else segments of
+            100 steps; on the eager path, no checkpointing.
         compile: fuse the step with torch.compile (falls back to eager, saying so in
             Result.engine, where no compiler works).
 
@@ -201,7 +204,8 @@ def simulate(
     if eng is not None and need_grad and record_every is None:
         # Fast gradient: fused forward without a graph, fused per-step VJPs backward.
         eps_all = noise if stream is None else stream.take(steps)
-        state = rollout_with_adjoint(eng, state, sig[:steps], eps_all, g, segment=checkpoint_every or 100)
+        segment = checkpoint_every or auto_segment(state, steps)
+        state = rollout_with_adjoint(eng, state, sig[:steps], eps_all, g, segment=segment)
         engine_name += " + adjoint"
     elif eng is not None and need_grad:
         # Recording trajectories with gradients: autograd through the eager step.
@@ -302,15 +306,26 @@ def _compiled_engine(cfg, state, sig, g, need_grad, M):
     S, Bm = pack_state(state)
     G = pack_gains(g).detach().contiguous()
     eps0 = torch.zeros(M, cfg.scenario.plant.r, dtype=sig.dtype, device=sig.device)
-    try:
+
+    def probe(e):
         with torch.no_grad(), warnings.catch_warnings():
             # torch's compiler stack raises its own DeprecationWarnings while compiling; under
             # `-W error` they would abort the compile.
             warnings.simplefilter("ignore", DeprecationWarning)
-            S1, _ = eng.forward(S, Bm, sig[0], eps0, G)
+            S1, _ = e.forward(S, Bm, sig[0], eps0, G)
             if need_grad:
-                eng.vjp(S, Bm, sig[0], eps0, G, S1, torch.zeros_like(G))
+                e.vjp(S, Bm, sig[0], eps0, G, S1, torch.zeros_like(G))
+
+    try:
+        probe(eng)
     except Exception as exc:  # any compiler failure: fall back, and say so in Result.engine
         msg = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+        if eng.cpp_wrapper:  # the C++ wrapper needs a working C++ toolchain; try the Python one
+            try:
+                eng = get_engine(cfg, True, cpp_wrapper=False)
+                probe(eng)
+                return eng, "compiled"
+            except Exception:
+                pass
         return eager_twin(eng), f"eager (compile failed: {msg})"
     return eng, "compiled"

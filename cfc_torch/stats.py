@@ -1,10 +1,16 @@
-"""Binomial confidence bounds for violation probabilities (SPEC §6)."""
+"""Statistics of violation probabilities (SPEC §6).
+
+- `clopper_pearson_upper`, `paths_needed`: the binomial bound that *verification* claims.
+- `tail_exceedance`: a peaks-over-threshold estimate of P(worst ratio >= 1) from the largest
+  per-path ratios |x|/kc, |ξ|/kb. A heuristic for *selecting* candidates likely to pass a
+  verification (it sees past the paths run, where the binomial count cannot); never a claim.
+"""
 
 from __future__ import annotations
 
 import math
 
-__all__ = ["clopper_pearson_upper", "paths_needed"]
+__all__ = ["clopper_pearson_upper", "paths_needed", "tail_exceedance"]
 
 
 def _binom_cdf(k: int, n: int, p: float) -> float:
@@ -54,3 +60,51 @@ def paths_needed(p_max: float, confidence: float = 0.95) -> int:
     if not (0.0 < p_max < 1.0):
         raise ValueError(f"p_max = {p_max!r}: give a probability in (0, 1)")
     return math.ceil(math.log(1.0 - confidence) / math.log1p(-p_max))
+
+
+def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: float = 1.0) -> float:
+    """Estimated P(R >= level) for a path's worst ratio R, from the largest ratios of n paths.
+
+    Peaks-over-threshold with an exponential tail (the generalised Pareto family with shape
+    0, the usual domain of attraction of maxima of diffusions): with u the (k+1)-th largest
+    ratio and β the mean excess of the k largest over u,
+
+        P(R >= level) ≈ (k / n) · exp(-(level - u) / β)      (level > u),
+
+    and the empirical fraction of ratios >= level when more than k of them are. A few ratios
+    beyond the bound enter the mean excess like any other, so candidates that each show one
+    violating path are still ranked by the rest of their tail. The default k = n/25 was picked
+    on example 1 (8 gain sets, 3,000 paths of 30 s each, seeds outside every tuning role):
+    with k = n/100 the estimates of one gain set on three batches of 1,000 paths spread over
+    up to 6 decades (the top few paths are rare excursions, not an exponential tail); with
+    n/25 within about one decade. Sets that violated on 1 and 3 of the 3,000 paths had
+    estimates over 1e-4 on their clean batches; sets with none, 6e-7 to 8e-5. Good for
+    ranking candidates, not a bound.
+
+    Args:
+        top: the largest per-path ratios (any order; at least k + 1 of them, or all n).
+        n: paths the ratios came from.
+        k: exceedances used (default max(10, n // 25)).
+        level: the bound, as a ratio (1: the constraint itself).
+
+    Returns:
+        the estimate in [0, 1].
+    """
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n = {n!r}: the number of paths must be an int >= 1")
+    vals = sorted((float(v) for v in top), reverse=True)
+    if len(vals) > n:
+        raise ValueError(f"tail_exceedance: {len(vals)} ratios for n = {n} paths; give at most n")
+    if any(not math.isfinite(v) for v in vals):
+        vals = [v if math.isfinite(v) else math.inf for v in vals]
+    k = max(10, n // 25) if k is None else k
+    k = min(k, len(vals) - 1)
+    if k < 2:
+        raise ValueError(f"tail_exceedance needs at least 3 ratios (got {len(vals)}); run more paths")
+    u = vals[k]
+    if u >= level:  # more than k paths at or beyond the bound: the empirical fraction says it
+        return sum(v >= level for v in vals) / n
+    beta = sum(v - u for v in vals[:k]) / k
+    if beta <= 0.0:
+        return 0.0
+    return (k / n) * math.exp(-(level - u) / beta)

@@ -55,6 +55,25 @@ def test_tune_happy_path(tmp_path, capsys):
     assert rc == 3
 
 
+def test_start_choice(tmp_path, capsys):
+    # Default --start auto: the paper gains and their gentle variant (c_i = c_min + 0.1) are checked
+    # on the check batch and the tuner starts from the better; the choice is recorded.
+    out = tmp_path / "auto"
+    cli.tune_main([*TINY, "--iterations", "0", "--check-paths", "40", "--horizon", "3.0", "--out", str(out)])
+    data = json.loads((out / "gains.json").read_text())
+    start = data["start"]
+    assert set(start["candidates"]) == {"paper", "gentle"}
+    assert start["chosen"] == "gentle"  # the paper gains violate on about half the paths within 3 s
+    assert start["gains"]["c"] == pytest.approx([1.6] * 3)
+    assert start["candidates"]["paper"]["violations"] > 0 == start["candidates"]["gentle"]["violations"]
+    assert "better of paper / gentle" in capsys.readouterr().err
+    out2 = tmp_path / "gentle"
+    cli.tune_main([*TINY, "--iterations", "0", "--start", "gentle", "--c-min", "1.7", "--out", str(out2)])
+    data = json.loads((out2 / "gains.json").read_text())
+    assert data["start"]["chosen"] is None and data["start"]["gains"]["c"] == pytest.approx([1.8] * 3)
+    assert data["start"]["gains"]["zeta"] == 20.0  # only c moves
+
+
 def test_tune_exit_0_when_verified(tmp_path, safe_gains, capsys):
     out = tmp_path / "run"
     rc = cli.tune_main([*TINY, "--out", str(out), "--start", str(safe_gains), "--tune", "c", "--level", "0.5"])

@@ -68,11 +68,23 @@ def test_gradients_agree(scenario):
 def test_adjoint_segment_length_does_not_change_the_gradient(scenario):
     kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, seed=5, record_every=None, compile=True)
     out = []
-    for seg in (7, 1000):
+    for seg in (7, 1000, 1, None):  # None: auto, which stores every state (segment 1) at this size
         leaves, G = _gains(scenario, True)
         _cost(C.simulate(scenario, G, checkpoint_every=seg, **kw)).backward()
         out.append(leaves["c"].grad.clone())
-    torch.testing.assert_close(out[0], out[1], rtol=1e-12, atol=1e-14)
+    for o in out[1:]:
+        torch.testing.assert_close(o, out[0], rtol=1e-12, atol=1e-14)
+
+
+def test_auto_segment_stores_all_states_only_within_the_budget(scenario, monkeypatch):
+    from cfc_torch import _adjoint
+    from cfc_torch.simulate import _initial_state
+
+    st = _initial_state(scenario, 1, 256, torch.float64, "cpu")
+    per_step = sum(t.numel() * t.element_size() for t in st)
+    assert _adjoint.auto_segment(st, 30_000) == (1 if per_step * 30_000 <= _adjoint.STORE_ALL_BYTES else 100)
+    monkeypatch.setattr(_adjoint, "STORE_ALL_BYTES", per_step * 10)
+    assert _adjoint.auto_segment(st, 10) == 1 and _adjoint.auto_segment(st, 11) == 100
 
 
 def test_disabling_compile_says_so(scenario, monkeypatch):
@@ -90,3 +102,33 @@ def test_recorded_trajectories_agree(scenario):
         fast = C.simulate(scenario, scenario.paper_gains, compile=True, **kw)
     for name in ("t", "x", "xi", "r", "theta", "w", "v", "u"):
         torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-10, atol=1e-10, msg=name)
+
+
+def _fake_compile(fail_cpp: bool, fail_python: bool):
+    """Stands in for torch.compile: returns the eager function, or one that raises like a broken toolchain."""
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("C++ compile failed: no compiler (simulated)")
+
+    def compile(fn, **opts):
+        cpp = bool(opts.get("options", {}).get("cpp_wrapper"))
+        return broken if (fail_cpp if cpp else fail_python) else fn
+
+    return compile
+
+
+@pytest.mark.parametrize("fail_cpp,fail_python,expect", [(True, False, "compiled"), (True, True, "eager (compile failed")])
+def test_compiler_failures_fall_back_and_say_so(scenario, monkeypatch, fail_cpp, fail_python, expect):
+    from cfc_torch import _engine
+
+    sc = C.presets.paper_example_1()  # its own object: a fresh engine cache entry
+    monkeypatch.setattr(_engine, "_CACHE", {})
+    monkeypatch.setattr(_engine.torch, "compile", _fake_compile(fail_cpp, fail_python))
+    kw = dict(t_final=0.05, n_paths=3, seed=4, record_every=None)
+    with torch.no_grad():
+        res = C.simulate(sc, sc.paper_gains, compile=True, **kw)
+        plain = C.simulate(sc, sc.paper_gains, **kw)
+    assert res.engine.startswith(expect), res.engine
+    if fail_python:
+        assert "no compiler (simulated)" in res.engine
+    torch.testing.assert_close(res.int_e2, plain.int_e2, rtol=1e-12, atol=0)

@@ -161,3 +161,29 @@ def test_failed_checks_widen_the_safety_margin(ex1):
     assert res.state["barrier_onset"] == pytest.approx(0.65)  # floored
     assert [h["penalty_scale"] for h in res.history] == [1.0, 2.0] and res.state["penalty_scale"] == 4.0
     assert not res.passed_check
+
+
+def test_checks_require_a_small_extrapolated_tail(ex1):
+    from tuning.optimise import better, check_entry
+
+    rep = dataclasses.replace(
+        cfc_torch_report(ex1), violations=0, warnings=[], tail_probability=1e-4)
+    w = CostWeights()
+    assert not check_entry(rep, w, 3e-5)["passed"]  # 0 violations, but the tail says ~1e-4
+    assert check_entry(rep, w, None)["passed"] and check_entry(rep, w, 2e-4)["passed"]
+    assert check_entry(dataclasses.replace(rep, tail_probability=None), w, 3e-5)["passed"]  # too few paths to tell
+    one = dataclasses.replace(rep, violations=1)  # a violating check path: the estimate decides, or the count
+    assert check_entry(one, w, 2e-4)["passed"] and not check_entry(one, w, None)["passed"]
+    assert not check_entry(dataclasses.replace(one, tail_probability=None), w, 2e-4)["passed"]
+    # among failing candidates the smaller tail is the safer one
+    risky = check_entry(dataclasses.replace(rep, tail_probability=5e-4), w, 3e-5)
+    safer = check_entry(rep, w, 3e-5)
+    assert better(safer, risky) and not better(risky, safer)
+    with pytest.raises(ValueError, match="check_tail_level"):
+        TunerSettings(check_tail_level=0.0)
+
+
+def cfc_torch_report(sc):
+    from tuning.verify import verify
+
+    return verify(sc, SAFE, VerificationSettings(paths=4, batch=4, t_final=0.05))

@@ -105,3 +105,59 @@ def test_settings_are_validated():
         VerificationSettings(paths=0)
     with pytest.raises(ValueError, match="role"):
         VerificationSettings(role="tune")
+
+
+def test_tail_exceedance_recovers_an_exponential_tail():
+    # R = 0.5 + Exp(scale 0.05): P(R >= 1) = exp(-10) = 4.54e-5, ten times beyond 1/n for n = 2e4.
+    torch = pytest.importorskip("torch")
+    gen = torch.Generator().manual_seed(0)
+    n = 20_000
+    r = 0.5 + torch.empty(n, dtype=torch.float64).exponential_(1 / 0.05, generator=gen)
+    r = r[r < 1.0][:n - 1].tolist() + [0.9]  # keep every ratio below the bound
+    top = sorted(r, reverse=True)[:1000]
+    est = cfc_torch.tail_exceedance(top, len(r))
+    assert 4.54e-5 / 2 < est < 4.54e-5 * 2
+    # the estimate falls as the tail moves away from the bound, and a hit is counted as such
+    # shifted down by 3 scales: the estimate falls by ~e^3 = 20
+    assert est / 40 < cfc_torch.tail_exceedance([x - 0.15 for x in top], len(r)) < est / 10
+    # one ratio beyond the bound raises the estimate (through the mean excess) but keeps it smooth
+    hit = cfc_torch.tail_exceedance([1.2] + top[:-1], len(r))
+    assert est < hit < 1 / len(r)
+    many = [1.5] * 900 + top[:100]  # more than k = n/25 = 800 beyond the bound: the plain fraction
+    assert cfc_torch.tail_exceedance(many, len(r)) == pytest.approx(900 / len(r))
+
+
+def test_tail_exceedance_rejects_bad_input():
+    with pytest.raises(ValueError, match="at least 3"):
+        cfc_torch.tail_exceedance([0.5, 0.4], 2)
+    with pytest.raises(ValueError, match="at most n"):
+        cfc_torch.tail_exceedance([0.5] * 5, 4)
+    with pytest.raises(ValueError, match="n = 0"):
+        cfc_torch.tail_exceedance([0.5] * 5, 0)
+
+
+def test_report_tail_and_worst_ratios(ex1):
+    s = VerificationSettings(paths=200, batch=100, t_final=0.5, seed=3)
+    rep = verify(ex1, SAFE, s)
+    res = [cfc_torch.simulate(ex1, SAFE, t_final=0.5, n_paths=100, seed=x, record_every=None) for x in rep.seeds]
+    worst = sorted((max(a, b) for r in res for a, b in zip(r.peak_x.max(-1).values.tolist(),
+                                                            r.peak_xi.max(-1).values.tolist())), reverse=True)
+    assert rep.worst_ratios == pytest.approx(worst[:10], rel=1e-12)
+    assert rep.tail_probability == pytest.approx(cfc_torch.tail_exceedance(worst[:11], 200, k=10), rel=1e-12)
+    assert rep.tail_probability == pytest.approx(cfc_torch.tail_exceedance(worst, 200), rel=1e-12)
+    small = verify(ex1, SAFE, dataclasses.replace(s, paths=50, batch=50))
+    assert small.tail_probability is None  # too few paths to extrapolate
+
+
+def test_tracking_metrics_exclude_failed_paths(ex2):
+    # Printed example 2: every path crosses a barrier within ~5 s; the tracking means are over the
+    # paths that did not fail (none here): None, not the 0 of integrals that stopped early.
+    s = VerificationSettings(paths=20, batch=20, t_final=6.0, allow_infeasible=True)
+    rep = verify(ex2, ex2.paper_gains, s)
+    assert rep.failed == 20 and rep.metrics["tracked_paths"] == 0
+    assert rep.metrics["rms_e"] is None and rep.metrics["rms_e_late"] is None
+    mixed = verify(ex2, ex2.paper_gains, dataclasses.replace(s, t_final=0.06, paths=200, batch=200))
+    res = cfc_torch.simulate(ex2, ex2.paper_gains, t_final=0.06, n_paths=200, seed=mixed.seeds[0], record_every=None)
+    ok = ~res.failed
+    assert 0 < int(ok.sum()) < 200 and mixed.metrics["tracked_paths"] == int(ok.sum())
+    assert mixed.metrics["rms_e"] == pytest.approx(float((res.int_e2[ok].mean() / 0.06) ** 0.5), rel=1e-12)

@@ -34,7 +34,7 @@ from .config import Config, ConfigError, load_config, preset_scenario
 from .cost import CostWeights
 from .io import write_json
 from .optimise import TunerSettings, TuningInterrupted, minibatch_horizon
-from .params import GainSpace, ParamError, parse_tune
+from .params import GainSpace, ParamError, gentle_start, parse_tune
 from .report import comparison_table
 from .run import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_NOT_VERIFIED, EXIT_VERIFIED, RunError, TuneJob, run_job
 from .seeds import SeedError
@@ -196,7 +196,9 @@ def _tune_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder (gains.json, history.csv, report.txt, checkpoint.pt)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--tune", help="gains to tune, comma-separated (default: c,a,gamma,sigma,zeta)")
-    p.add_argument("--start", type=Path, help="start gains from a JSON file (default: the paper gains)")
+    p.add_argument("--start", default="auto",
+                   help="start gains: 'auto' (default: check the paper gains and their gentle variant, start from "
+                        "the better), 'paper', 'gentle' (every c_i = c_min + 0.1) or a gains JSON file")
     p.add_argument("--c-min", type=float, help="floor of c (default 1.5, SPEC §3.3)")
     g = p.add_argument_group("tuner")
     g.add_argument("--iterations", type=int, help="optimiser iterations (default 40)")
@@ -210,7 +212,9 @@ def _tune_parser() -> argparse.ArgumentParser:
     g.add_argument("--grad-clip", type=float, help="clip each gradient entry to +-this (default 1)")
     g.add_argument("--grad-checkpoint", type=int, help="steps per activation-checkpoint segment (default: auto)")
     g.add_argument("--check-every", type=int, help="check the iterate on the check batch every N iterations (default 5)")
-    g.add_argument("--check-paths", type=int, help="paths of the check batch (default 1000)")
+    g.add_argument("--check-paths", type=int, help="paths of the check batch (default 3000)")
+    g.add_argument("--check-tail-level", type=float,
+                   help="a check passes when the estimated violation probability is <= this (default 1e-4; 0: off, then no check path may violate)")
     g.add_argument("--patience", type=int, help="early stop after N iterations without improvement (0: never)")
     g.add_argument("--zeroth-order", help="gains whose gradient comes from CRN central differences instead of "
                    "autodiff, comma-separated, or 'none' (default: zeta,zeta_m)")
@@ -225,6 +229,9 @@ def _tune_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", action="store_true", help="write trajectories.png and history.png to --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
+
+
+START_MODES = ("auto", "paper", "gentle")
 
 
 def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
@@ -243,13 +250,16 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
     flags = dict(iterations=args.iterations, paths=args.paths, horizon=args.tune_horizon, dt=args.dt, lr=args.lr,
                  optimizer=args.optimizer, lr_schedule=args.lr_schedule, noise=args.noise, dtype=args.dtype,
                  grad_clip=args.grad_clip, grad_checkpoint=args.grad_checkpoint, check_every=args.check_every,
-                 check_paths=args.check_paths, seed=seed, allow_infeasible=True if args.allow_infeasible else None,
+                 check_paths=args.check_paths, seed=seed,
+                 check_tail_level=args.check_tail_level or None, allow_infeasible=True if args.allow_infeasible else None,
                  compile=compile_, fd_step=args.fd_step,
                  zeroth_order=None if args.zeroth_order is None else tuple(
                      n.strip() for n in args.zeroth_order.split(",") if n.strip() and n.strip() != "none"))
     settings = _settings(TunerSettings, cfgt, flags, "tuner settings")
     if patience is not None:
         settings = dataclasses.replace(settings, patience=None if patience == 0 else patience)
+    if args.check_tail_level == 0:
+        settings = dataclasses.replace(settings, check_tail_level=None)
     weights = _settings(CostWeights, cfg.cost if cfg else {}, {}, "[cost]")
     vflags = dict(paths=args.verify_paths, batch=args.verify_batch, level=args.level, confidence=args.confidence,
                   seed=seed, brownian_bridge=True if args.bridge else None,
@@ -258,8 +268,9 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
     verification = dataclasses.replace(verification, t_final=scenario.t_final, dt=scenario.dt)
     if settings.allow_infeasible != verification.allow_infeasible:
         raise ConfigError("allow_infeasible differs between [tune] and [verify]; use --allow-infeasible")
-    if args.start:
-        start, _ = _load_gains_file(args.start)
+    mode = args.start if args.start in START_MODES else "file"
+    if mode == "file":
+        start, _ = _load_gains_file(Path(args.start))
     elif cfg is not None and cfg.start is not None:
         start = cfg.start
     elif scenario.paper_gains is not None:
@@ -268,6 +279,16 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
         raise ConfigError("no start gains: the scenario has no paper gains; give [start] in the config or --start FILE")
     tune_names = parse_tune(args.tune if args.tune is not None else (cfg.tune if cfg and cfg.tune else None))
     c_min = args.c_min if args.c_min is not None else (cfg.c_min if cfg and cfg.c_min is not None else 1.5)
+    nominal = "paper" if start is scenario.paper_gains else "given"
+    candidates: dict[str, Gains] = {}
+    if mode in ("gentle", "auto"):
+        gentle = gentle_start(start, scenario.n, c_min)
+        if "c" not in tune_names and mode == "auto":
+            candidates = {}  # c is fixed: the gentle variant would not be a point of this search
+        elif mode == "gentle":
+            start = gentle
+        else:
+            candidates = {nominal: start, "gentle": gentle}
     space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=cfg.box if cfg else {})
     refs = {}
     if scenario.paper_gains is not None:
@@ -275,7 +296,8 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
     rs = args.random_search if args.random_search is not None else (cfg.random_search if cfg and cfg.random_search
                                                                     else 0)
     return TuneJob(scenario=scenario, space=space, settings=settings, weights=weights, verification=verification,
-                   out=args.out, references=refs, random_search=rs, command=["cfc-tune", *argv],
+                   out=args.out, references=refs, random_search=rs, start_candidates=candidates,
+                   command=["cfc-tune", *argv],
                    scenario_info=info)
 
 
@@ -292,8 +314,14 @@ def tune_main(argv: list[str] | None = None) -> int:
     s = job.settings
     _allow_recompiles(s.compile)
     bar = Progress(s.iterations, label="tune", enabled=not args.no_progress)
-    origin = (f"--start {args.start}" if args.start else "the [start] of --config" if job.space.start is not
-              job.scenario.paper_gains else "the paper gains")
+    if job.start_candidates:
+        origin = "the better of " + " / ".join(job.start_candidates) + " on the check batch"
+    elif args.start not in START_MODES:
+        origin = f"--start {args.start}"
+    elif args.start == "gentle":
+        origin = f"the gentle start (c_i = {job.space.c_min + 0.1:g})"
+    else:
+        origin = "the [start] of --config" if job.space.start is not job.scenario.paper_gains else "the paper gains"
     print(f"cfc-tune: {job.scenario.name}, tuning {','.join(job.space.tune)} "
           f"({job.space.dim} parameters) from {origin}; "
           f"{s.iterations} iterations x {s.paths} paths of {minibatch_horizon(job.scenario, s)[0]:g} s; "

@@ -2,10 +2,14 @@
 
 One iteration: θ -> gains (tuning.params) -> simulate a minibatch of paths (one seed, so every
 path of the minibatch and every finite-difference probe shares its noise: common random
-numbers) -> cost (tuning.cost) -> backward -> clip the gradient norm -> optimiser step with
-the scheduled learning rate. Every ``check_every`` iterations the current gains run on the
+numbers) -> cost (tuning.cost) -> backward, with the entries of gains whose autodiff gradient
+is biased (ζ: the filter's sign() switching) replaced by central differences on the same
+noise -> clip the gradient entry-wise -> optimiser step with the scheduled learning rate.
+Failed checks widen the cost's safety margin (TunerSettings.margin_step, penalty_growth).
+Every ``check_every`` iterations the current gains run on the
 *check* batch (full horizon, seeds of the "check" role, the same batch every time so checks
-compare candidates on common noise); a candidate passes when no check path violates, and the
+compare candidates on common noise); a candidate passes when no check path violates and the
+extrapolated tail probability of its worst ratios is small (check_tail_level), and the
 passing candidate with the lowest performance cost (tracking + effort, tuning.cost.performance)
 is kept as the best. The start is checked first: from a start that passes, the best can only
 improve on it.
@@ -47,6 +51,7 @@ __all__ = [
     "better",
     "check_candidates",
     "check_entry",
+    "choose_start",
     "learning_rate",
     "report_score",
     "select_and_verify",
@@ -85,9 +90,17 @@ class TunerSettings:
             per path-step were measured, so ~6 GiB).
         check_every: check the current gains every this many iterations (0: only the start and
             the last iterate).
-        check_paths: paths of the check batch (full verification horizon). 1,000 by default: a
-            candidate must pass it with no violation, so it is a useful filter before the final
-            3,000-path verification (500 let candidates with p ~ 2e-3 through).
+        check_paths: paths of the check batch (full verification horizon). 3,000 by default: a
+            candidate must pass it with no violation (500 let candidates with p ~ 2e-3 through;
+            1,000 let p ~ 3e-4 through, which then failed the 3,000-path verification).
+        check_tail_level: a check passes when the estimated violation probability of its
+            paths (cfc_torch.tail_exceedance of the per-path worst ratios, violating paths
+            included) is <= this (default 1e-4); None: when no check path violates. Checks
+            under 100 paths have no estimate and use the count. Why not the count alone: on
+            example 1 violations are rare tail events, and some are common to every gain set
+            measured (check path 707 of seed 100,002 violates for all 48 sets of a grid over
+            c_1 in [1.6, 3], c_2 in [1.6, 6], ζ in [7, 20]), so "no violating check path" can be
+            out of reach while the probability is still well below the verification level.
         patience: stop when the smoothed cost (EMA, weight 0.2) has not improved by 0.1% for
             this many iterations (None: never).
         seed: the run seed (tuning.seeds: tune, check and verify noise are disjoint).
@@ -129,7 +142,8 @@ class TunerSettings:
     noise: str = "fresh"
     grad_checkpoint: int | None = None
     check_every: int = 5
-    check_paths: int = 1000
+    check_paths: int = 3000
+    check_tail_level: float | None = 1e-4
     patience: int | None = 20
     seed: int = 0
     allow_infeasible: bool = False
@@ -186,6 +200,9 @@ class TunerSettings:
             raise ValueError(f"TunerSettings.fd_step = {self.fd_step!r}; give a step in θ (log-gain) units in (0, 1)")
         if self.patience is not None:
             pos_int("patience")
+        if self.check_tail_level is not None and not (0.0 < self.check_tail_level < 1.0):
+            raise ValueError(f"TunerSettings.check_tail_level = {self.check_tail_level!r}; give a probability in "
+                             "(0, 1), e.g. 1e-4, or None to select on the violation count alone")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -245,6 +262,8 @@ class TuneResult:
 def report_score(report: VerificationReport, weights: CostWeights) -> float:
     """The performance cost (tuning.cost.performance) from a report's metrics."""
     m = report.metrics
+    if m["rms_e_late"] is None:  # every path failed
+        return math.inf
     return weights.tracking_late * m["rms_e_late"] ** 2 + weights.tracking * m["rms_e"] ** 2 + weights.effort * m[
         "rms_u"] ** 2
 
@@ -258,24 +277,59 @@ def check_candidates(scenario: Scenario, candidates: list[Gains], *, settings: T
     return verify_population(scenario, candidates, vs)
 
 
-def check_entry(report: VerificationReport, weights: CostWeights) -> dict[str, Any]:
+def check_entry(report: VerificationReport, weights: CostWeights, tail_level: float | None = None) -> dict[str, Any]:
+    """One check's record. Passed: no scenario warning and, with a tail_level, the estimated
+    violation probability (report.tail_probability, which counts violating check paths too) is
+    <= tail_level; without a tail_level, or for checks under 100 paths (no estimate), no check
+    path may violate."""
+    tail = report.tail_probability
+    if tail_level is None or tail is None:
+        ok = report.violations == 0
+    else:
+        ok = tail <= tail_level
     return {"violations": report.violations, "paths": report.paths, "score": report_score(report, weights),
-            "passed": report.violations == 0 and not report.warnings, "rms_e_late": report.metrics["rms_e_late"],
+            "passed": ok and not report.warnings,
+            "rms_e_late": report.metrics["rms_e_late"],
             "peak": max(report.metrics["peak_x"] + report.metrics["peak_xi"]),
-            "first_violation_s": report.metrics["first_violation_s"]}
+            "tail": tail, "first_violation_s": report.metrics["first_violation_s"]}
 
 
 def better(entry: dict[str, Any], best: dict[str, Any] | None) -> bool:
     """Passing beats failing. Among passing candidates the lower performance score wins; among
-    failing ones fewer violations, then the larger margin (lower worst peak |x|/kc, |ξ|/kb over
-    the check paths): the candidate most likely to pass the held-out verification."""
+    failing ones the lower estimated violation probability (tail), then fewer violating check
+    paths, then the larger margin (lower worst peak |x|/kc, |ξ|/kb): the candidate most likely
+    to pass the held-out verification."""
     if best is None:
         return True
     if entry["passed"] != best["passed"]:
         return entry["passed"]
     if entry["passed"]:
         return entry["score"] < best["score"]
-    return (entry["violations"], entry.get("peak", 0.0)) < (best["violations"], best.get("peak", 0.0))
+
+    def risk(e: dict[str, Any]) -> tuple[float, float, float]:
+        tail = e.get("tail")
+        return (math.inf if tail is None else tail, e["violations"], e.get("peak", 0.0))
+
+    return risk(entry) < risk(best)
+
+
+def choose_start(scenario: Scenario, candidates: dict[str, Gains], *, settings: TunerSettings,
+                 weights: CostWeights = CostWeights(), verification: VerificationSettings = VerificationSettings(),
+                 ) -> tuple[str, dict[str, dict[str, Any]]]:
+    """Check start candidates on the check batch (one population) and pick the best by `better`.
+
+    Returns (name of the chosen start, {name: check entry}). Ties keep the first given.
+    """
+    if not candidates:
+        raise ValueError("choose_start needs at least one candidate")
+    names = list(candidates)
+    reports = check_candidates(scenario, [candidates[k] for k in names], settings=settings, verification=verification)
+    entries = {k: check_entry(r, weights, settings.check_tail_level) for k, r in zip(names, reports, strict=True)}
+    best = names[0]
+    for k in names[1:]:
+        if better(entries[k], entries[best]):
+            best = k
+    return best, entries
 
 
 def _finite_differences(scenario: Scenario, space: GainSpace, theta: torch.Tensor, index: list[int],
@@ -340,6 +394,7 @@ def tune(
     resume: dict[str, Any] | None = None,
     checkpoint: Callable[[dict[str, Any]], None] | None = None,
     callback: Callable[[dict[str, Any], dict[str, Any]], None] | None = None,
+    start_check: dict[str, Any] | None = None,
 ) -> TuneResult:
     """Tune the gains of `space` on `scenario`.
 
@@ -353,6 +408,8 @@ def tune(
         checkpoint: called with the state dict after every completed iteration (e.g. an atomic save).
         callback: called as callback(record, state) after every iteration (progress bars); it may
             raise KeyboardInterrupt.
+        start_check: the start's check entry if it was already checked on this run's check
+            batch (e.g. by `choose_start`); otherwise the start is checked first.
 
     Returns:
         TuneResult. Raises TuningInterrupted on KeyboardInterrupt (state as of the last completed
@@ -394,12 +451,13 @@ def tune(
         return snap
 
     def check(cands: list[Gains]) -> list[dict[str, Any]]:
-        return [check_entry(r, w) for r in check_candidates(scenario, cands, settings=s, verification=verification)]
+        reports = check_candidates(scenario, cands, settings=s, verification=verification)
+        return [check_entry(r, w, s.check_tail_level) for r in reports]
 
     t_start = time.perf_counter() - state["wall_s"]
     try:
         if state["start_check"] is None:
-            entry = check([space.to_gains(state["theta"])])[0]
+            entry = start_check if start_check is not None else check([space.to_gains(state["theta"])])[0]
             state["start_check"] = entry
             if entry["passed"]:
                 state["best"] = {**entry, "theta": state["theta"].clone(), "iteration": 0, "source": "start"}
@@ -460,7 +518,7 @@ def tune(
                 if better(entry, state["best"]):
                     state["best"] = {**entry, "theta": theta.detach().clone(), "iteration": it + 1,
                                      "source": f"iteration {it + 1}"}
-                if entry["violations"] > 0:
+                if not entry["passed"]:
                     state["barrier_onset"] = max(s.margin_floor, state["barrier_onset"] - s.margin_step)
                     state["penalty_scale"] = min(s.penalty_cap, state.get("penalty_scale", 1.0) * s.penalty_growth)
             best = state["best"]

@@ -27,7 +27,7 @@ import torch
 from cfc_torch import Gains
 from cfc_torch.gains import default_zeta_m
 
-__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "GainSpace", "ParamError", "parse_tune"]
+__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "GainSpace", "ParamError", "gentle_start", "parse_tune"]
 
 GAIN_NAMES = ("c", "a", "gamma", "sigma", "zeta", "zeta_m")
 _CHANNEL = ("c", "a", "gamma", "sigma")
@@ -229,3 +229,17 @@ class GainSpace:
             for i, v in enumerate(vals):
                 out[f"{name}_{i + 1}" if name in _CHANNEL else name] = float(v)
         return out
+
+
+def gentle_start(gains: Gains, n: int, c_min: float = 1.5, offset: float = 0.1) -> Gains:
+    """`gains` with every c_i set to c_min + offset: the least aggressive c the theory admits.
+
+    On example 1 lowering c is what keeps the states inside their bounds (SPEC §7: c_i = 2 gave
+    no violation in 300 paths where the paper's 5.7 violated on ~98%; measured here, c_i = 1.6
+    gave none in 3,000), so this is a natural safe-side start for the tuner to climb from. It is
+    a heuristic, not a guarantee: the tuner checks it like any other candidate.
+    """
+    if gains.population is not None:
+        raise ParamError("gentle_start takes one candidate (no population dimension)")
+    c = torch.full((n,), float(c_min) + float(offset), dtype=torch.float64)
+    return Gains(c=c, a=gains.a, gamma=gains.gamma, sigma=gains.sigma, zeta=gains.zeta, zeta_m=gains.zeta_m)

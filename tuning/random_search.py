@@ -115,7 +115,7 @@ def random_search(
                                verification=verification)
     checks, best, best_i = [], None, short[0]
     for i, rep in zip(short, reports, strict=True):
-        entry = check_entry(rep, weights)
+        entry = check_entry(rep, weights, s.check_tail_level)
         checks.append({"index": i, **entry})
         if better(entry, best):
             best, best_i = entry, i

@@ -9,7 +9,9 @@ from .verify import VerificationReport
 __all__ = ["comparison_table", "gains_table"]
 
 
-def _fmt(v: float) -> str:
+def _fmt(v: float | None) -> str:
+    if v is None:  # e.g. rms_e over zero paths that did not fail
+        return "-"
     if v == 0:
         return "0"
     if abs(v) >= 1e4 or abs(v) < 1e-3:

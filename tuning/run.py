@@ -30,7 +30,8 @@ from cfc_torch.gains import default_zeta_m
 from . import __version__
 from .cost import CostWeights
 from .io import atomic_write_text, jsonable, load_checkpoint, save_checkpoint, write_csv, write_json
-from .optimise import FinalOutcome, TunerSettings, TuningInterrupted, minibatch_horizon, select_and_verify, tune
+from .optimise import (FinalOutcome, TunerSettings, TuningInterrupted, choose_start, minibatch_horizon,
+                       select_and_verify, tune)
 from .params import GainSpace
 from .random_search import random_search
 from .report import comparison_table, gains_table
@@ -81,6 +82,9 @@ class TuneJob:
         settings, weights, verification: see TunerSettings, CostWeights, VerificationSettings.
         references: extra gain sets for the table (e.g. {"paper": scenario.paper_gains}).
         random_search: baseline candidates (0: none).
+        start_candidates: if given, the start is chosen among these (tuning.optimise.choose_start:
+            checked on the check batch, passing beats failing, then the lower score) and
+            `space.start` is only the nominal one; e.g. {"paper": ..., "gentle": ...}.
         out: output folder.
         command: the command line, recorded in gains.json.
         scenario_info: how the scenario was given (preset / config), recorded.
@@ -94,6 +98,7 @@ class TuneJob:
     out: Path
     references: dict[str, Gains] = field(default_factory=dict)
     random_search: int = 0
+    start_candidates: dict[str, Gains] = field(default_factory=dict)
     command: list[str] = field(default_factory=list)
     scenario_info: dict[str, Any] = field(default_factory=dict)
 
@@ -109,6 +114,7 @@ class TuneJob:
             "box": {k: list(v) for k, v in self.space.box.items()},
             "start": gains_payload(self.space.start),
             "random_search": self.random_search,
+            "start_candidates": {k: gains_payload(v) for k, v in self.start_candidates.items()},
         }
 
 
@@ -165,9 +171,24 @@ def run_job(
         ckpt["tuner"] = state
         save()
 
+    space, start_name, start_check = job.space, None, None
+    if job.start_candidates:
+        choice = ckpt.get("start_choice")
+        if choice is None:
+            try:
+                name, entries = choose_start(job.scenario, job.start_candidates, settings=job.settings,
+                                             weights=job.weights, verification=job.verification)
+            except KeyboardInterrupt:
+                raise TuningInterrupted(0, str(ckpt_path)) from None
+            choice = {"name": name, "gains": gains_payload(job.start_candidates[name]), "checks": entries}
+            ckpt["start_choice"] = choice
+            save()
+        start_name, start_check = choice["name"], choice["checks"][choice["name"]]
+        space = dataclasses.replace(job.space, start=job.start_candidates[start_name])
     try:
-        result = tune(job.scenario, job.space, settings=job.settings, weights=job.weights,
-                      verification=job.verification, resume=ckpt["tuner"], checkpoint=on_state, callback=progress)
+        result = tune(job.scenario, space, settings=job.settings, weights=job.weights,
+                      verification=job.verification, resume=ckpt["tuner"], checkpoint=on_state, callback=progress,
+                      start_check=start_check)
     except TuningInterrupted as exc:
         raise TuningInterrupted(exc.iteration, str(ckpt_path)) from None
     ckpt["phase"] = "tuned"
@@ -189,7 +210,7 @@ def run_job(
         if rs_info is not None:
             refs["random search"] = Gains.from_dict(rs_info["gains"])
         outcome = select_and_verify(
-            job.scenario, result.gains, source=result.source, start=job.space.start,
+            job.scenario, result.gains, source=result.source, start=space.start,
             start_passed_check=result.start_passed_check, references=refs, verification=job.verification,
             weights=job.weights,
             progress=(lambda d, t: phase_progress("verification", d, t)) if phase_progress else None,
@@ -201,7 +222,7 @@ def run_job(
     table_reports = dict(outcome.table)
     if outcome.source.startswith("start"):
         table_reports = {"returned (start)": outcome.report, **table_reports}
-    table_gains = {"tuned": result.gains, "returned (start)": outcome.gains, "start": job.space.start, **refs}
+    table_gains = {"tuned": result.gains, "returned (start)": outcome.gains, "start": space.start, **refs}
     table = comparison_table(table_reports)
     gains_txt = gains_table({"returned": gains_payload(outcome.gains),
                              **{k: gains_payload(v) for k, v in refs.items()}})
@@ -221,7 +242,8 @@ def run_job(
                        for name, rep in table_reports.items()},
         "table": table,
         "gains_table": gains_txt,
-        "start": {"gains": gains_payload(job.space.start), "check": result.state["start_check"]},
+        "start": {"gains": gains_payload(space.start), "check": result.state["start_check"], "chosen": start_name,
+                  "candidates": (ckpt.get("start_choice") or {}).get("checks")},
         "tuning": {"settings": job.settings.to_dict(), "weights": job.weights.to_dict(), "tune": list(job.space.tune),
                    "c_min": job.space.c_min, "box": {k: list(v) for k, v in job.space.box.items()},
                    "stopped": result.stopped, "iterations_run": result.state["iteration"],

@@ -124,11 +124,17 @@ class VerificationReport:
             `confidence_effective` (= confidence unless several looks were taken).
         level, confidence, looks: the request.
         reason: one sentence, why verified or not.
-        metrics: SPEC §6 metrics over all paths: rms_e, rms_e_late, max_abs_e, rms_u, max_abs_u,
-            rms_v, max_abs_v, peak_x, peak_xi (per channel, max over paths), first_violation_s.
+        metrics: SPEC §6 metrics: rms_e, rms_e_late, rms_u, rms_v over the paths that did not
+            fail (`tracked_paths` of them; None if every path failed), max_abs_e, max_abs_u,
+            max_abs_v, peak_x, peak_xi (per channel, max over paths), first_violation_s,
+            failed_fraction.
         bridge_expected_extra: expected grid-missed crossings (Brownian bridge) or None.
         seeds, batch, t_final, dt, dtype, role: how the noise was drawn (reproducible).
         early_stopped, warnings, wall_s, engine (simulate's code path: "eager", "compiled", ...).
+        tail_probability: cfc_torch.tail_exceedance of the per-path worst ratios (max over
+            channels of |x_i|/kc_i and |ξ_i|/kb_i): an extrapolated P(violation) that the tuner
+            uses to select candidates; not part of the claim. None with fewer than 100 paths.
+        worst_ratios: the 10 largest per-path worst ratios, largest first.
     """
 
     verified: bool
@@ -154,6 +160,8 @@ class VerificationReport:
     warnings: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     engine: str = ""
+    tail_probability: float | None = None
+    worst_ratios: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -180,6 +188,8 @@ class _Accumulator:
         self.peak_x = [0.0] * n
         self.peak_xi = [0.0] * n
         self.first_violation = math.inf
+        self.tracked = 0
+        self.worst: list[torch.Tensor] = []  # per path: max over channels of |x|/kc and |ξ|/kb
         self.bridge = None
         self.T = 0.0
         self.Tl = 0.0
@@ -192,8 +202,15 @@ class _Accumulator:
         self.paths += viol.numel()
         self.k += int(viol.sum())
         self.failed += int(sel(res.failed).sum())
+        # Tracking and effort over the paths that did not fail (a failed path's integrals stop
+        # at its failure time), like Result.metrics.
+        ok = ~sel(res.failed)
+        self.tracked += int(ok.sum())
         for name in self.sums:
-            self.sums[name] += float(sel(getattr(res, name)).to(torch.float64).sum())
+            v = sel(getattr(res, name)).to(torch.float64)
+            self.sums[name] += float(torch.where(ok, v, torch.zeros_like(v)).sum())
+        worst = torch.maximum(sel(res.peak_x).max(dim=-1).values, sel(res.peak_xi).max(dim=-1).values)
+        self.worst.append(worst.detach().to(torch.float64).flatten().cpu())
         for name in self.max:
             self.max[name] = max(self.max[name], float(sel(getattr(res, name)).max()))
         px = sel(res.peak_x).max(dim=0).values.tolist()
@@ -208,20 +225,40 @@ class _Accumulator:
         self.T = res.steps * res.dt
         self.Tl = res.late_duration
 
+    def top(self, count: int) -> list[float]:
+        """The `count` largest per-path worst ratios, largest first."""
+        if not self.worst:
+            return []
+        w = torch.cat(self.worst)
+        return torch.topk(w, min(count, w.numel())).values.tolist()
+
+    def tail(self) -> float | None:
+        """cfc_torch.tail_exceedance of the worst ratios (None with fewer than 100 paths)."""
+        if self.paths < 100:
+            return None
+        k = max(10, self.paths // 25)
+        return cfc_torch.tail_exceedance(self.top(k + 1), self.paths, k=k)
+
     def metrics(self) -> dict[str, Any]:
         n = max(self.paths, 1)
+        m = self.tracked
+
+        def rms(name: str, duration: float) -> float | None:  # None: every path failed
+            return math.sqrt(self.sums[name] / (m * duration)) if m else None
+
         return {
-            "rms_e": math.sqrt(self.sums["int_e2"] / (n * self.T)),
-            "rms_e_late": math.sqrt(self.sums["int_e2_late"] / (n * self.Tl)),
+            "rms_e": rms("int_e2", self.T),
+            "rms_e_late": rms("int_e2_late", self.Tl),
             "max_abs_e": self.max["max_abs_e"],
-            "rms_u": math.sqrt(self.sums["int_u2"] / (n * self.T)),
+            "rms_u": rms("int_u2", self.T),
             "max_abs_u": self.max["max_abs_u"],
-            "rms_v": math.sqrt(self.sums["int_v2"] / (n * self.T)),
+            "rms_v": rms("int_v2", self.T),
             "max_abs_v": self.max["max_abs_v"],
             "peak_x": self.peak_x,
             "peak_xi": self.peak_xi,
             "first_violation_s": None if math.isinf(self.first_violation) else self.first_violation,
             "failed_fraction": self.failed / n,
+            "tracked_paths": m,
         }
 
 
@@ -321,7 +358,7 @@ def verify_population(
             upper=upper, level=s.level, confidence=s.confidence, confidence_effective=conf, looks=s.looks, reason=why,
             metrics=a.metrics(), bridge_expected_extra=a.bridge, seeds=list(seeds_used[: math.ceil(a.paths / s.batch)]),
             batch=s.batch, t_final=float(t_final), dt=float(dt), dtype=s.dtype, role=s.role, early_stopped=stopped[i],
-            warnings=list(reasons), wall_s=wall, engine=engine,
+            warnings=list(reasons), wall_s=wall, engine=engine, tail_probability=a.tail(), worst_ratios=a.top(10),
         ))
     return out
 
