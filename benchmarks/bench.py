@@ -96,10 +96,12 @@ def grad_case(M: int, T: float, dtype_name: str, engine: str, segment: int | Non
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     for v in leaves.values():
         v.grad = None
+    rss0 = _rss_now()
     t2 = time.perf_counter()
     res = C.simulate(sc, G, t_final=T, **kw)
     J = res.int_e2.mean() + 1e-3 * res.int_u2.mean()
     t3 = time.perf_counter()
+    rss_fwd = _rss_now()  # the rollout's stored states are all held here: the gradient's high-water mark
     J.backward()
     t4 = time.perf_counter()
     with torch.no_grad():
@@ -112,9 +114,19 @@ def grad_case(M: int, T: float, dtype_name: str, engine: str, segment: int | Non
         "plain_forward_s": t6 - t5, "backward_over_forward": (t4 - t3) / (t3 - t2),
         "gradient_over_plain_forward": (t4 - t2) / (t6 - t5),
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "rss_after_forward_gib": rss_fwd / 2**30, "rss_before_forward_gib": rss0 / 2**30,
         "rss_before_gib": rss_before / 2**20,
         "dJ_dc": leaves["c"].grad.tolist(), "J": float(J),
     }
+
+
+def _rss_now() -> int:
+    """Current resident set size in bytes (Linux /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError):
+        return 0
 
 
 def _sub(args: list[str], threads: int, extra_env: dict[str, str] | None = None) -> dict:
@@ -237,7 +249,8 @@ def _print_grad(r: dict) -> None:
     how = f"segment {r.get('segment')}, {'C++' if r.get('cpp_wrapper', True) else 'Python'} wrapper"
     print(f"gradient {r['paths']} paths, {r['horizon_s']} s, {r['dtype']}, {r['engine']} ({how}): total {r['gradient_s']:.1f} s "
           f"(forward {r['forward_s']:.1f} s, backward {r['backward_s']:.1f} s, bwd/fwd {r['backward_over_forward']:.2f}, "
-          f"gradient/plain forward {r['gradient_over_plain_forward']:.2f}), peak RSS {r['peak_rss_gib']:.2f} GiB",
+          f"gradient/plain forward {r['gradient_over_plain_forward']:.2f}), RSS {r.get('rss_before_forward_gib', 0):.2f} -> "
+          f"{r.get('rss_after_forward_gib', 0):.2f} GiB over the forward (peak incl. compiling {r['peak_rss_gib']:.2f})",
           flush=True)
 
 

@@ -4,7 +4,9 @@ Forward: run the compiled step without an autograd graph, keeping the packed sta
 `segment` steps. Backward: for each segment, from the last to the first, recompute its
 states from the stored one (no graph), then walk back through it calling the compiled
 `vjp` of the step. Memory is O(steps/segment + segment) states; time is about two forwards
-plus one fused VJP per step. The result equals autograd through `step` (same formulas,
+plus one fused VJP per step. With segment = 1 every state goes into one preallocated buffer
+and the backward recomputes nothing (one forward plus one VJP per step; `auto_segment`
+picks it while the buffer fits in STORE_ALL_BYTES). The result equals autograd through `step` (same formulas,
 traced by torch.func), checked in tests/test_fast_path.py.
 """
 
@@ -20,7 +22,7 @@ __all__ = ["STORE_ALL_BYTES", "auto_segment", "rollout_with_adjoint"]
 #: Keep every step's state (segment = 1: the backward recomputes nothing) while the states
 #: of the whole rollout take at most this many bytes. Measured on the 2-core CPU, example 1,
 #: 256 paths, f64: backward 0.77-0.84 ms/step with segments of 100 against 0.56-0.61 ms/step
-#: storing all (the rollout's states then take ~2.3 GB for 30 s).
+#: storing all (the rollout's states then take ~2.3 GB for 30 s, in one buffer zeroed up front).
 STORE_ALL_BYTES = 3 * 2**30
 
 
@@ -33,13 +35,23 @@ class _Rollout(torch.autograd.Function):
         # that do not require grad; this also keeps dynamo from touching .grad of non-leaves.
         G = G.detach()
         S, Bm = S0.detach(), Bm0
+        store = None
         with torch.no_grad():
+            if segment == 1:
+                # Every state, into one buffer allocated (and zeroed, so its pages are mapped)
+                # up front: keeping each step's freshly allocated output instead page-faults on
+                # new memory every step (measured 462 against 240 us/step at 256 paths, f64).
+                store = (torch.zeros((steps, *S.shape), dtype=S.dtype, device=S.device),
+                         torch.zeros((steps, *Bm.shape), dtype=Bm.dtype, device=Bm.device))
             for k in range(steps):
-                if k % segment == 0:
+                if store is not None:
+                    store[0][k].copy_(S)
+                    store[1][k].copy_(Bm)
+                elif k % segment == 0:
                     checkpoints.append((S, Bm))
                 S, Bm = engine.forward(S, Bm, sig[k], eps[k], G)
         ctx.engine, ctx.sig, ctx.eps, ctx.segment = engine, sig, eps, segment
-        ctx.checkpoints = checkpoints
+        ctx.checkpoints, ctx.store = checkpoints, store
         ctx.G = G
         ctx.mark_non_differentiable(Bm)
         return S, Bm
@@ -48,10 +60,19 @@ class _Rollout(torch.autograd.Function):
     def backward(ctx, grad_S, grad_Bm):
         engine, sig, eps, segment = ctx.engine, ctx.sig, ctx.eps, ctx.segment
         G = ctx.G
+        steps = sig.shape[0]
+        if ctx.store is not None:
+            buf, bbuf = ctx.store
+            cot = torch.zeros_like(buf[0]) if grad_S is None else grad_S.contiguous()
+            acc = torch.zeros_like(G)
+            with torch.no_grad():
+                for k in reversed(range(steps)):
+                    cot, acc = engine.vjp(buf[k], bbuf[k], sig[k], eps[k], G, cot, acc)
+            ctx.store = ctx.G = None
+            return None, None, None, None, None, cot, acc
         S0 = ctx.checkpoints[0][0]
         cot = torch.zeros_like(S0) if grad_S is None else grad_S.contiguous()
         acc = torch.zeros_like(G)
-        steps = sig.shape[0]
         with torch.no_grad():
             for s in reversed(range(len(ctx.checkpoints))):
                 k0 = s * segment

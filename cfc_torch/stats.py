@@ -82,7 +82,8 @@ def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: fl
     ranking candidates, not a bound.
 
     Args:
-        top: the largest per-path ratios (any order; at least k + 1 of them, or all n).
+        top: the largest per-path ratios (any order; at least k + 1 of them, or all n; when
+            more than k reach the level, pass all of those, since their count is the answer).
         n: paths the ratios came from.
         k: exceedances used (default max(10, n // 25)).
         level: the bound, as a ratio (1: the constraint itself).

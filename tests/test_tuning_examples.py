@@ -41,13 +41,43 @@ def test_compare_gains_example(tmp_path, capsys):
     assert mod.main(["--tuned", str(tmp_path / "missing.json")]) == 2
 
 
+def test_frontier_example(tmp_path, capsys):
+    mod = _load("frontier")
+    out = tmp_path / "rows.json"
+    assert mod.main(["--c1", "1.6,5.7", "--zeta", "20", "--paths", "120", "--batch", "60", "--horizon", "3",
+                     "--no-compile", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [(r["c1"], r["zeta"]) for r in rows] == [(1.6, 20.0), (5.7, 20.0)]
+    # the paper's c = 5.7 breaks kc_3 within 3 s on many paths; c_1 = 1.6 on none of these
+    assert rows[1]["violations"] > rows[0]["violations"] == 0
+    assert rows[0]["tail_probability"] is not None and "rms_e_late" in capsys.readouterr().out
+
+
 def test_shipped_gain_files_load():
     import cfc_torch
 
     paper = cfc_torch.Gains.from_json((ROOT / "examples" / "results" / "paper_gains_example_1.json").read_text())
     assert paper.c.tolist() == [5.7] * 3 and float(paper.zeta) == 20.0
-    tuned = ROOT / "examples" / "results" / "paper_example_1_tuned.json"
-    if tuned.exists():
-        data = json.loads(tuned.read_text())
+    for name in ("paper_example_1_tuned.json", "paper_example_2_amended_tuned.json"):
+        path = ROOT / "examples" / "results" / name
+        data = json.loads(path.read_text())
         assert {"scenario", "gains", "verification", "history", "command", "seeds", "versions"} <= set(data)
-        cfc_torch.Gains.from_json(tuned.read_text())
+        assert data["command"].startswith("cfc-tune ")
+        cfc_torch.Gains.from_json(path.read_text())
+        # The shipped claim is internally consistent: its bound is the Clopper-Pearson bound of its
+        # count, "verified" says bound <= level, and the held-out seeds are outside the tuning range.
+        v = data["verification"]
+        assert v["upper"] == pytest.approx(
+            cfc_torch.clopper_pearson_upper(v["violations"], v["paths"], v["confidence_effective"]), rel=1e-12)
+        assert data["verified"] == v["verified"] == (v["upper"] <= v["level"] and not v["warnings"])
+        lo, hi = data["seeds"]["tune"]
+        assert v["role"] == "verify" and all(not lo <= s < hi for s in v["seeds"])
+
+
+def test_rare_excursion_example(capsys):
+    mod = _load("rare_excursion")
+    assert mod.main(["--horizon", "0.3", "--c1", "1.6,5.7", "--c2", "1.6", "--zeta", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "noise seed 100002, path 707 of 1000" in out and "of 2 gain sets violate" in out
+    with pytest.raises(SystemExit):
+        mod.main(["--path", "1000"])

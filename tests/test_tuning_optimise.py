@@ -187,3 +187,22 @@ def cfc_torch_report(sc):
     from tuning.verify import verify
 
     return verify(sc, SAFE, VerificationSettings(paths=4, batch=4, t_final=0.05))
+
+
+def test_a_failed_check_backtracks_to_the_best_passing_iterate(ex1):
+    # From a passing start, one huge step makes c aggressive enough to break kc_3 on the check
+    # paths; the tuner then returns to the start with fresh optimiser moments and half the step.
+    space = GainSpace(start=SAFE, n=3, tune="c")
+    s = _settings(iterations=2, horizon=1.0, check_every=1, check_paths=8, lr=3.0, zeroth_order=(), grad_clip=None)
+    vs = VerificationSettings(t_final=1.0, batch=8)
+    res = tune(ex1, space, settings=s, verification=vs)
+    h = res.history
+    assert res.start_passed_check and not h[0]["check_passed"], h[0]
+    assert h[0]["backtracked_to"] == 0 and h[1]["lr"] == pytest.approx(0.5 * learning_rate(s, 1))
+    assert res.state["lr_scale"] == pytest.approx(0.5 if h[1]["check_passed"] else 0.25)
+    off = tune(ex1, space, settings=dataclasses.replace(s, backtrack=None), verification=vs)
+    assert "backtracked_to" not in off.history[0] and off.history[1]["lr"] == pytest.approx(learning_rate(s, 1))
+    # without backtracking the second step starts from the failed iterate, with it from the start
+    assert off.history[0]["c_1"] == pytest.approx(h[0]["c_1"])
+    start_c = float(SAFE.c[0])
+    assert abs(h[1]["c_1"] - start_c) < abs(off.history[1]["c_1"] - start_c)

@@ -161,3 +161,11 @@ def test_tracking_metrics_exclude_failed_paths(ex2):
     ok = ~res.failed
     assert 0 < int(ok.sum()) < 200 and mixed.metrics["tracked_paths"] == int(ok.sum())
     assert mixed.metrics["rms_e"] == pytest.approx(float((res.int_e2[ok].mean() / 0.06) ** 0.5), rel=1e-12)
+
+
+def test_report_tail_is_the_plain_fraction_when_most_paths_violate(ex1):
+    # The paper's gains break kc_3 on most paths within 3 s: more than k = n/25 violating paths,
+    # so the estimate is their fraction over all paths (not over the k + 1 largest kept).
+    rep = verify(ex1, ex1.paper_gains, VerificationSettings(paths=200, batch=200, t_final=3.0, seed=2))
+    assert rep.violations > 200 // 25
+    assert rep.tail_probability == pytest.approx(rep.violations / 200)

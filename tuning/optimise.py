@@ -5,7 +5,9 @@ path of the minibatch and every finite-difference probe shares its noise: common
 numbers) -> cost (tuning.cost) -> backward, with the entries of gains whose autodiff gradient
 is biased (ζ: the filter's sign() switching) replaced by central differences on the same
 noise -> clip the gradient entry-wise -> optimiser step with the scheduled learning rate.
-Failed checks widen the cost's safety margin (TunerSettings.margin_step, penalty_growth).
+Failed checks widen the cost's safety margin (TunerSettings.margin_step, penalty_growth) and,
+once some iterate has passed, send θ back to the best passing one with a smaller step
+(TunerSettings.backtrack).
 Every ``check_every`` iterations the current gains run on the
 *check* batch (full horizon, seeds of the "check" role, the same batch every time so checks
 compare candidates on common noise); a candidate passes when no check path violates and the
@@ -97,8 +99,8 @@ class TunerSettings:
             paths (cfc_torch.tail_exceedance of the per-path worst ratios, violating paths
             included) is <= this (default 1e-4); None: when no check path violates. Checks
             under 100 paths have no estimate and use the count. Why not the count alone: on
-            example 1 violations are rare tail events, and some are common to every gain set
-            measured (check path 707 of seed 100,002 violates for all 48 sets of a grid over
+            example 1 violations are rare tail events, and some are common to nearly every gain set
+            measured (check path 707 of seed 100,002 violates for 47 of the 48 sets of a grid over
             c_1 in [1.6, 3], c_2 in [1.6, 6], ζ in [7, 20]), so "no violating check path" can be
             out of reach while the probability is still well below the verification level.
         patience: stop when the smoothed cost (EMA, weight 0.2) has not improved by 0.1% for
@@ -126,6 +128,13 @@ class TunerSettings:
             crosses it) that 256 short paths cannot see, and lowering q0 alone was measured too
             weak (the cost at the bound stays 1 per channel): c_1 stalled at 2.5 with 2-3
             violations per 1,000 checked paths. margin_step = 0 and penalty_growth = 1 turn it off.
+        backtrack: after a failed check, when some earlier iterate passed, go back to the best
+            passing iterate, restart the optimiser's moments and multiply the learning rate by
+            this (a trust-region habit; None: keep going from the failed iterate). Measured on
+            example 1 without it: after the iterate passed at c_1 = 1.89, ζ = 9.4 the minibatch
+            cost kept pulling c_1 up (2.07 ... 2.52) for 20 iterations with 3-11 violating check
+            paths each, while the penalty weights grew 64-fold: those checks were spent away
+            from the frontier.
     """
 
     iterations: int = 40
@@ -154,6 +163,7 @@ class TunerSettings:
     margin_floor: float = 0.6
     penalty_growth: float = 2.0
     penalty_cap: float = 64.0
+    backtrack: float | None = 0.5
 
     def __post_init__(self) -> None:
         def pos_int(name: str, allow_zero: bool = False) -> None:
@@ -200,6 +210,9 @@ class TunerSettings:
             raise ValueError(f"TunerSettings.fd_step = {self.fd_step!r}; give a step in θ (log-gain) units in (0, 1)")
         if self.patience is not None:
             pos_int("patience")
+        if self.backtrack is not None and not (0.0 < self.backtrack <= 1.0):
+            raise ValueError(f"TunerSettings.backtrack = {self.backtrack!r}; give a learning-rate factor in (0, 1], "
+                             "e.g. 0.5, or None to keep going from a failed iterate")
         if self.check_tail_level is not None and not (0.0 < self.check_tail_level < 1.0):
             raise ValueError(f"TunerSettings.check_tail_level = {self.check_tail_level!r}; give a probability in "
                              "(0, 1), e.g. 1e-4, or None to select on the violation count alone")
@@ -367,6 +380,7 @@ def _new_state(space: GainSpace, settings: TunerSettings, weights: CostWeights) 
         "start_check": None,
         "barrier_onset": weights.barrier_onset,  # q0, lowered by failed checks (margin_step)
         "penalty_scale": 1.0,  # times the barrier and peak weights, grown by failed checks
+        "lr_scale": 1.0,  # times the scheduled learning rate, shrunk by backtracking
         "ema": None,
         "ema_best": None,
         "stale": 0,
@@ -469,7 +483,7 @@ def tune(
             it = state["iteration"]
             t_it = time.perf_counter()
             noise_seed = seed_for(s.seed, "tune", it if s.noise == "fresh" else 0)
-            lr = learning_rate(s, it)
+            lr = learning_rate(s, it) * state.get("lr_scale", 1.0)
             for group in opt.param_groups:
                 group["lr"] = lr
             opt.zero_grad(set_to_none=True)
@@ -521,6 +535,14 @@ def tune(
                 if not entry["passed"]:
                     state["barrier_onset"] = max(s.margin_floor, state["barrier_onset"] - s.margin_step)
                     state["penalty_scale"] = min(s.penalty_cap, state.get("penalty_scale", 1.0) * s.penalty_growth)
+                    best_now = state["best"]
+                    if s.backtrack is not None and best_now is not None and best_now["passed"]:
+                        # Back to the best passing iterate, fresh moments, smaller steps.
+                        with torch.no_grad():
+                            theta.copy_(best_now["theta"])
+                        opt = _make_optimizer(s, theta)
+                        state["lr_scale"] = state.get("lr_scale", 1.0) * s.backtrack
+                        record["backtracked_to"] = best_now["iteration"]
             best = state["best"]
             record["best_verified_score"] = best["score"] if best is not None and best["passed"] else None
             record["best_iteration"] = best["iteration"] if best is not None else None

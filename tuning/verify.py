@@ -237,6 +237,9 @@ class _Accumulator:
         if self.paths < 100:
             return None
         k = max(10, self.paths // 25)
+        hits = int(sum(int((w >= 1.0).sum()) for w in self.worst))
+        if hits > k:  # the empirical fraction (tail_exceedance would only see the k + 1 it is given)
+            return hits / self.paths
         return cfc_torch.tail_exceedance(self.top(k + 1), self.paths, k=k)
 
     def metrics(self) -> dict[str, Any]:
