@@ -23,16 +23,24 @@ def test_paper_gains_violate_on_most_full_horizon_paths(ex1):
 
 
 @pytest.mark.slow
-def test_shipped_tuned_gains_reverify_on_fresh_noise(capsys):
-    """The shipped result, verified again on held-out seeds it never saw (another --seed)."""
-    if not TUNED.exists():
-        pytest.skip("no shipped tuned result")
+def test_shipped_tuned_gains_reverify_on_fresh_noise(tmp_path, capsys):
+    """The shipped claim (violation probability <= 1e-3) against noise it never saw (another --seed).
+
+    Not "verified again", which would be a coin flip by design (a 95 % bound passes with some
+    probability only): the observed fraction on as many fresh paths must lie below the level,
+    which fails with negligible probability if the claim holds (the shipped gains showed 1 in
+    12,000) and with near certainty if the true probability were several times the level.
+    """
     data = json.loads(TUNED.read_text())
-    seed = data["seeds"]["seed"] + 1
-    rc = cli.verify_main([str(TUNED), "--preset", "paper-example-1", "--paths", "3000", "--seed", str(seed),
-                          "--no-progress"])
-    assert rc == (0 if data["verified"] else 3)
-    assert data["verification"]["paths"] >= 3000 and data["verification"]["t_final"] == 30.0
+    assert data["verified"] and data["verification"]["t_final"] == 30.0
+    n = data["verification"]["paths"]
+    out = tmp_path / "fresh.json"
+    cli.verify_main([str(TUNED), "--preset", "paper-example-1", "--paths", str(n),
+                     "--seed", str(data["seeds"]["seed"] + 1), "--no-progress", "--json", str(out)])
+    reports = json.loads(out.read_text())["reports"]
+    rep = reports["gains"]
+    assert rep["paths"] == n and rep["seeds"] != data["verification"]["seeds"]
+    assert rep["violations"] / n <= data["verification"]["level"]
 
 
 @pytest.mark.slow

@@ -76,8 +76,11 @@ class TunerSettings:
             horizon; None: the scenario's). Shorter horizons are much cheaper, but violations
             can start late (SPEC §7): the checks and the final verification always use the
             verification horizon (30 s for the presets).
-        dtype: "float32" (default for minibatches: ~1.5x faster gradients measured at 256 paths,
-            and the cost's gradient agrees with float64 to ~1e-4) or "float64".
+        dtype: "float32" (default for minibatches; the cost's gradient agrees with float64 to
+            ~1e-4, at half the memory) or "float64". It was chosen when float32 gradients ran
+            ~1.5x faster; with the C++ wrapper and the store-all adjoint they no longer do on
+            the 2-core CPU (256 paths x 30 s: 20.4 s in float32, 18.9 s in float64,
+            benchmarks/bench.py). The default is kept so that the shipped results reproduce.
         optimizer: "adam" (default) or "sgd" (with momentum 0.9).
         lr, lr_schedule, lr_final, warmup: learning rate in θ units (log-gain: 0.1 changes a
             gain by ~10% per step); "cosine" decays from lr to lr·lr_final over the iterations
