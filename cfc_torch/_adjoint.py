@@ -6,8 +6,8 @@ states from the stored one (no graph), then walk back through it calling the com
 `vjp` of the step. Memory is O(steps/segment + segment) states; time is about two forwards
 plus one fused VJP per step. With segment = 1 every state goes into one preallocated buffer
 and the backward recomputes nothing (one forward plus one VJP per step; `auto_segment`
-picks it while the buffer fits in STORE_ALL_BYTES). The result equals autograd through `step` (same formulas,
-traced by torch.func), checked in tests/test_fast_path.py.
+picks it while the buffer fits in STORE_ALL_BYTES). The result equals autograd through
+`step` (same formulas, traced by torch.func), checked in tests/test_fast_path.py.
 """
 
 from __future__ import annotations

@@ -146,8 +146,7 @@ def get_engine(cfg: StepConfig, compile: bool, cpp_wrapper: bool | None = None) 
         opts: dict = dict(dynamic=False, fullgraph=True)
         if cpp:
             opts["options"] = {"cpp_wrapper": True}
-        eng = Engine(cfg, "compiled", *(torch.compile(fn, **opts) for fn in _make_pure(cfg)))
-        eng.cpp_wrapper = cpp
+        eng = Engine(cfg, "compiled", *(torch.compile(fn, **opts) for fn in _make_pure(cfg)), cpp_wrapper=cpp)
         _CACHE[key] = eng
         return eng
 

@@ -316,16 +316,17 @@ def _compiled_engine(cfg, state, sig, g, need_grad, M):
             if need_grad:
                 e.vjp(S, Bm, sig[0], eps0, G, S1, torch.zeros_like(G))
 
-    try:
-        probe(eng)
-    except Exception as exc:  # any compiler failure: fall back, and say so in Result.engine
-        msg = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
-        if eng.cpp_wrapper:  # the C++ wrapper needs a working C++ toolchain; try the Python one
-            try:
-                eng = get_engine(cfg, True, cpp_wrapper=False)
-                probe(eng)
-                return eng, "compiled"
-            except Exception:
-                pass
-        return eager_twin(eng), f"eager (compile failed: {msg})"
-    return eng, "compiled"
+    def engines():
+        yield eng
+        if eng.cpp_wrapper:  # the C++ wrapper needs a working C++ toolchain; then try the Python one
+            yield get_engine(cfg, True, cpp_wrapper=False)
+
+    first = None
+    for e in engines():
+        try:
+            probe(e)
+            return e, "compiled"
+        except Exception as exc:  # any compiler failure: the next engine, else eager, said in Result.engine
+            first = first or exc
+    msg = f"{type(first).__name__}: {str(first).splitlines()[0][:200] if str(first) else ''}"
+    return eager_twin(eng), f"eager (compile failed: {msg})"

@@ -281,14 +281,10 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
     c_min = args.c_min if args.c_min is not None else (cfg.c_min if cfg and cfg.c_min is not None else 1.5)
     nominal = "paper" if start is scenario.paper_gains else "given"
     candidates: dict[str, Gains] = {}
-    if mode in ("gentle", "auto"):
-        gentle = gentle_start(start, scenario.n, c_min)
-        if "c" not in tune_names and mode == "auto":
-            candidates = {}  # c is fixed: the gentle variant would not be a point of this search
-        elif mode == "gentle":
-            start = gentle
-        else:
-            candidates = {nominal: start, "gentle": gentle}
+    if mode == "gentle":
+        start = gentle_start(start, scenario.n, c_min)
+    elif mode == "auto" and "c" in tune_names:  # with c fixed the gentle variant is no point of the search
+        candidates = {nominal: start, "gentle": gentle_start(start, scenario.n, c_min)}
     space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=cfg.box if cfg else {})
     refs = {}
     if scenario.paper_gains is not None:

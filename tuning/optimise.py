@@ -52,6 +52,7 @@ __all__ = [
     "TuningInterrupted",
     "better",
     "check_candidates",
+    "check_entries",
     "check_entry",
     "choose_start",
     "learning_rate",
@@ -293,6 +294,13 @@ def check_candidates(scenario: Scenario, candidates: list[Gains], *, settings: T
     return verify_population(scenario, candidates, vs)
 
 
+def check_entries(scenario: Scenario, candidates: list[Gains], *, settings: TunerSettings, weights: CostWeights,
+                  verification: VerificationSettings) -> list[dict[str, Any]]:
+    """`check_candidates`, each report turned into its `check_entry` under settings.check_tail_level."""
+    reports = check_candidates(scenario, candidates, settings=settings, verification=verification)
+    return [check_entry(r, weights, settings.check_tail_level) for r in reports]
+
+
 def check_entry(report: VerificationReport, weights: CostWeights, tail_level: float | None = None) -> dict[str, Any]:
     """One check's record. Passed: no scenario warning and, with a tail_level, the estimated
     violation probability (report.tail_probability, which counts violating check paths too) is
@@ -339,8 +347,9 @@ def choose_start(scenario: Scenario, candidates: dict[str, Gains], *, settings: 
     if not candidates:
         raise ValueError("choose_start needs at least one candidate")
     names = list(candidates)
-    reports = check_candidates(scenario, [candidates[k] for k in names], settings=settings, verification=verification)
-    entries = {k: check_entry(r, weights, settings.check_tail_level) for k, r in zip(names, reports, strict=True)}
+    found = check_entries(scenario, [candidates[k] for k in names], settings=settings, weights=weights,
+                          verification=verification)
+    entries = dict(zip(names, found, strict=True))
     best = names[0]
     for k in names[1:]:
         if better(entries[k], entries[best]):
@@ -468,8 +477,7 @@ def tune(
         return snap
 
     def check(cands: list[Gains]) -> list[dict[str, Any]]:
-        reports = check_candidates(scenario, cands, settings=s, verification=verification)
-        return [check_entry(r, w, s.check_tail_level) for r in reports]
+        return check_entries(scenario, cands, settings=s, weights=w, verification=verification)
 
     t_start = time.perf_counter() - state["wall_s"]
     try:

@@ -23,7 +23,7 @@ import cfc_torch
 from cfc_torch import Gains, Scenario, ScenarioWarning
 
 from .cost import CostWeights, cost
-from .optimise import TunerSettings, better, check_candidates, check_entry, minibatch_horizon
+from .optimise import TunerSettings, better, check_entries, minibatch_horizon
 from .params import GainSpace
 from .seeds import seed_for
 from .verify import VerificationSettings, check_feasible
@@ -111,11 +111,10 @@ def random_search(
     n_checks = (s.iterations // s.check_every if s.check_every else 0) + 1  # the tuner's checks of iterates
     order = sorted(range(candidates), key=lambda i: (rows[i]["cost"], i))
     short = order[: max(1, min(n_checks, candidates))]
-    reports = check_candidates(scenario, [space.to_gains(thetas[i]) for i in short], settings=s,
-                               verification=verification)
+    entries = check_entries(scenario, [space.to_gains(thetas[i]) for i in short], settings=s, weights=weights,
+                            verification=verification)
     checks, best, best_i = [], None, short[0]
-    for i, rep in zip(short, reports, strict=True):
-        entry = check_entry(rep, weights, s.check_tail_level)
+    for i, entry in zip(short, entries, strict=True):
         checks.append({"index": i, **entry})
         if better(entry, best):
             best, best_i = entry, i

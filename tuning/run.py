@@ -30,8 +30,15 @@ from cfc_torch.gains import default_zeta_m
 from . import __version__
 from .cost import CostWeights
 from .io import atomic_write_text, jsonable, load_checkpoint, save_checkpoint, write_csv, write_json
-from .optimise import (FinalOutcome, TunerSettings, TuningInterrupted, choose_start, minibatch_horizon,
-                       select_and_verify, tune)
+from .optimise import (
+    FinalOutcome,
+    TunerSettings,
+    TuningInterrupted,
+    choose_start,
+    minibatch_horizon,
+    select_and_verify,
+    tune,
+)
 from .params import GainSpace
 from .random_search import random_search
 from .report import comparison_table, gains_table

@@ -238,9 +238,8 @@ class _Accumulator:
             return None
         k = max(10, self.paths // 25)
         hits = int(sum(int((w >= 1.0).sum()) for w in self.worst))
-        if hits > k:  # the empirical fraction (tail_exceedance would only see the k + 1 it is given)
-            return hits / self.paths
-        return cfc_torch.tail_exceedance(self.top(k + 1), self.paths, k=k)
+        # Every ratio at or beyond the bound, too: past k of them their count is the estimate.
+        return cfc_torch.tail_exceedance(self.top(max(k + 1, hits)), self.paths, k=k)
 
     def metrics(self) -> dict[str, Any]:
         n = max(self.paths, 1)
