@@ -94,23 +94,30 @@ def grad_case(M: int, T: float, dtype_name: str, engine: str, segment: int | Non
     (r.int_e2.mean() + r.int_u2.mean()).backward()  # warm-up / compile of forward and VJP
     t1 = time.perf_counter()
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    for v in leaves.values():
-        v.grad = None
-    rss0 = _rss_now()
-    t2 = time.perf_counter()
-    res = C.simulate(sc, G, t_final=T, **kw)
-    J = res.int_e2.mean() + 1e-3 * res.int_u2.mean()
-    t3 = time.perf_counter()
-    rss_fwd = _rss_now()  # the rollout's stored states are all held here: the gradient's high-water mark
-    J.backward()
-    t4 = time.perf_counter()
+    first = None
+    for rep in range(2 if compile else 1):
+        # Twice: the first gradient of a shape allocates (page-faults) its state store, the
+        # next ones reuse it, as the tuner's hundreds of gradients do.
+        for v in leaves.values():
+            v.grad = None
+        rss0 = _rss_now()
+        t2 = time.perf_counter()
+        res = C.simulate(sc, G, t_final=T, **kw)
+        J = res.int_e2.mean() + 1e-3 * res.int_u2.mean()
+        t3 = time.perf_counter()
+        rss_fwd = _rss_now()  # the rollout's stored states are all held here: the gradient's high-water mark
+        J.backward()
+        t4 = time.perf_counter()
+        if first is None:  # memory: the first gradient's (the later ones reuse its store)
+            first, rss_first = t4 - t2, (rss0, rss_fwd)
+    rss0, rss_fwd = rss_first
     with torch.no_grad():
         t5 = time.perf_counter()
         C.simulate(sc, G, t_final=T, **{**kw, "checkpoint_every": None})
         t6 = time.perf_counter()
     return {
         "paths": M, "horizon_s": T, "dtype": dtype_name, "engine": res.engine, "segment": segment,
-        "warmup_s": t1 - t0, "forward_s": t3 - t2, "backward_s": t4 - t3, "gradient_s": t4 - t2,
+        "warmup_s": t1 - t0, "first_gradient_s": first, "forward_s": t3 - t2, "backward_s": t4 - t3, "gradient_s": t4 - t2,
         "plain_forward_s": t6 - t5, "backward_over_forward": (t4 - t3) / (t3 - t2),
         "gradient_over_plain_forward": (t4 - t2) / (t6 - t5),
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
@@ -235,8 +242,11 @@ def _print_forward(row: dict) -> None:
     for k in ("cfc_compiled_f64", "cfc_compiled_f32", "cfc_eager_f64", "numpy_f64", "torchsde_f64"):
         if k in row and "path_steps_per_s" in row[k]:
             v = row[k]["path_steps_per_s"]
-            parts.append(f"{k}={v / 1e6:.3f}M ({base / v:.1f}x slower than compiled f64)" if k != "cfc_compiled_f64"
-                         else f"{k}={v / 1e6:.3f}M")
+            if k == "cfc_compiled_f64":
+                parts.append(f"{k}={v / 1e6:.3f}M")
+            else:
+                rel = f"{base / v:.1f}x slower" if v <= base else f"{v / base:.2f}x faster"
+                parts.append(f"{k}={v / 1e6:.3f}M ({rel} than compiled f64)")
         elif k in row:
             parts.append(f"{k}: {row[k].get('error')}")
     print("forward " + " | ".join(parts), flush=True)
@@ -247,7 +257,8 @@ def _print_grad(r: dict) -> None:
         print(f"gradient: error {r['error']}")
         return
     how = f"segment {r.get('segment')}, {'C++' if r.get('cpp_wrapper', True) else 'Python'} wrapper"
-    print(f"gradient {r['paths']} paths, {r['horizon_s']} s, {r['dtype']}, {r['engine']} ({how}): total {r['gradient_s']:.1f} s "
+    first = f", first of this shape {r['first_gradient_s']:.1f} s" if r.get("first_gradient_s") is not None else ""
+    print(f"gradient {r['paths']} paths, {r['horizon_s']} s, {r['dtype']}, {r['engine']} ({how}): total {r['gradient_s']:.1f} s{first} "
           f"(forward {r['forward_s']:.1f} s, backward {r['backward_s']:.1f} s, bwd/fwd {r['backward_over_forward']:.2f}, "
           f"gradient/plain forward {r['gradient_over_plain_forward']:.2f}), RSS {r.get('rss_before_forward_gib', 0):.2f} -> "
           f"{r.get('rss_after_forward_gib', 0):.2f} GiB over the forward (peak incl. compiling {r['peak_rss_gib']:.2f})",

@@ -5,6 +5,7 @@ Public names are re-exported here; every other module is an implementation detai
 """
 
 from . import presets as presets
+from ._adjoint import release_workspace as release_workspace
 from ._errors import CFCError as CFCError
 from ._errors import GainsError as GainsError
 from ._errors import InfeasibleScenarioError as InfeasibleScenarioError

@@ -6,24 +6,67 @@ states from the stored one (no graph), then walk back through it calling the com
 `vjp` of the step. Memory is O(steps/segment + segment) states; time is about two forwards
 plus one fused VJP per step. With segment = 1 every state goes into one preallocated buffer
 and the backward recomputes nothing (one forward plus one VJP per step; `auto_segment`
-picks it while the buffer fits in STORE_ALL_BYTES). The result equals autograd through
-`step` (same formulas, traced by torch.func), checked in tests/test_fast_path.py.
+picks it while the buffer fits in STORE_ALL_BYTES; a finished backward leaves that buffer
+for the next gradient of the same shape, see `_take_store`). Both loops run their compiled
+calls without dynamo's guard checks after one guarded call (`Engine.unguarded`). The result
+equals autograd through `step` (same formulas, traced by torch.func), checked in
+tests/test_fast_path.py.
 """
 
 from __future__ import annotations
+
+import threading
 
 import torch
 
 from ._engine import Engine, pack_gains, pack_state, unpack_state
 from ._step import LoopState
 
-__all__ = ["STORE_ALL_BYTES", "auto_segment", "rollout_with_adjoint"]
+__all__ = ["STORE_ALL_BYTES", "auto_segment", "rollout_with_adjoint", "release_workspace"]
 
 #: Keep every step's state (segment = 1: the backward recomputes nothing) while the states
 #: of the whole rollout take at most this many bytes. Measured on the 2-core CPU, example 1,
 #: 256 paths, f64: backward 0.77-0.84 ms/step with segments of 100 against 0.56-0.61 ms/step
 #: storing all (the rollout's states then take ~2.3 GB for 30 s, in one buffer zeroed up front).
 STORE_ALL_BYTES = 3 * 2**30
+
+# One spare state store, handed from a finished backward to the next forward. A fresh store
+# costs its page faults: zeroing 2.3 GB (256 paths, 30 s, f64) took 1.0-1.8 s here, against
+# 0.13 s to overwrite mapped memory; the tuner takes hundreds of gradients of one shape.
+# A rollout takes the spare (or allocates) in forward and gives it back at the end of its
+# backward, so two rollouts alive at once never share memory. At most one spare is kept.
+_SPARE: list[tuple[torch.Tensor, torch.Tensor]] = []
+_SPARE_LOCK = threading.Lock()
+
+
+def _take_store(steps: int, S: torch.Tensor, Bm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(steps, *S.shape) and (steps, *Bm.shape) buffers, from the spare when it is large enough."""
+    with _SPARE_LOCK:
+        spare = _SPARE.pop() if _SPARE else None
+    if spare is not None:
+        buf, bbuf = spare
+        if (buf.shape[1:] == S.shape and buf.dtype == S.dtype and buf.device == S.device
+                and bbuf.shape[1:] == Bm.shape and buf.shape[0] >= steps):
+            return buf[:steps], bbuf[:steps]
+        del spare, buf, bbuf  # wrong shape: free it before allocating the new one
+    # Zeroed up front so its pages are mapped before the loop: keeping each step's freshly
+    # allocated output instead page-faulted on new memory every step (measured 462 against
+    # 240 us/step at 256 paths, f64).
+    return (torch.zeros((steps, *S.shape), dtype=S.dtype, device=S.device),
+            torch.zeros((steps, *Bm.shape), dtype=Bm.dtype, device=Bm.device))
+
+
+def _give_back(store: tuple[torch.Tensor, torch.Tensor]) -> None:
+    buf, bbuf = store
+    base = (buf._base if buf._base is not None else buf, bbuf._base if bbuf._base is not None else bbuf)
+    with _SPARE_LOCK:
+        _SPARE[:] = [base]
+
+
+def release_workspace() -> None:
+    """Free the spare state store kept for the next gradient (up to STORE_ALL_BYTES)."""
+    with _SPARE_LOCK:
+        _SPARE.clear()
 
 
 class _Rollout(torch.autograd.Function):
@@ -38,18 +81,18 @@ class _Rollout(torch.autograd.Function):
         store = None
         with torch.no_grad():
             if segment == 1:
-                # Every state, into one buffer allocated (and zeroed, so its pages are mapped)
-                # up front: keeping each step's freshly allocated output instead page-faults on
-                # new memory every step (measured 462 against 240 us/step at 256 paths, f64).
-                store = (torch.zeros((steps, *S.shape), dtype=S.dtype, device=S.device),
-                         torch.zeros((steps, *Bm.shape), dtype=Bm.dtype, device=Bm.device))
-            for k in range(steps):
-                if store is not None:
-                    store[0][k].copy_(S)
-                    store[1][k].copy_(Bm)
-                elif k % segment == 0:
-                    checkpoints.append((S, Bm))
-                S, Bm = engine.forward(S, Bm, sig[k], eps[k], G)
+                store = _take_store(steps, S, Bm)
+            # Rows as tuples of views made in one call each (indexing in the loop costs ~1 us a row).
+            sig_k, eps_k = sig.unbind(0), eps.unbind(0)
+            S_store, B_store = (store[0].unbind(0), store[1].unbind(0)) if store is not None else (None, None)
+            with engine.unguarded({"forward": (S, Bm, sig_k[0], eps_k[0], G)}):
+                for k in range(steps):
+                    if store is not None:
+                        S_store[k].copy_(S)
+                        B_store[k].copy_(Bm)
+                    elif k % segment == 0:
+                        checkpoints.append((S, Bm))
+                    S, Bm = engine.forward(S, Bm, sig_k[k], eps_k[k], G)
         ctx.engine, ctx.sig, ctx.eps, ctx.segment = engine, sig, eps, segment
         ctx.checkpoints, ctx.store = checkpoints, store
         ctx.G = G
@@ -65,15 +108,19 @@ class _Rollout(torch.autograd.Function):
             buf, bbuf = ctx.store
             cot = torch.zeros_like(buf[0]) if grad_S is None else grad_S.contiguous()
             acc = torch.zeros_like(G)
-            with torch.no_grad():
-                for k in reversed(range(steps)):
-                    cot, acc = engine.vjp(buf[k], bbuf[k], sig[k], eps[k], G, cot, acc)
+            rows = tuple(t.unbind(0) for t in (buf, bbuf, sig, eps))
+            with torch.no_grad(), engine.unguarded({"vjp": (*(r[0] for r in rows), G, cot, acc)}):
+                for S_k, B_k, sig_k, eps_k in zip(*(reversed(r) for r in rows)):
+                    cot, acc = engine.vjp(S_k, B_k, sig_k, eps_k, G, cot, acc)
+            _give_back(ctx.store)
             ctx.store = ctx.G = None
             return None, None, None, None, None, cot, acc
         S0 = ctx.checkpoints[0][0]
         cot = torch.zeros_like(S0) if grad_S is None else grad_S.contiguous()
         acc = torch.zeros_like(G)
-        with torch.no_grad():
+        warm = {"forward": (S0, ctx.checkpoints[0][1], sig[0], eps[0], G),
+                "vjp": (S0, ctx.checkpoints[0][1], sig[0], eps[0], G, cot, acc)}
+        with torch.no_grad(), engine.unguarded(warm):
             for s in reversed(range(len(ctx.checkpoints))):
                 k0 = s * segment
                 k1 = min(steps, k0 + segment)

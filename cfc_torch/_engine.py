@@ -7,7 +7,8 @@ graph:
   the gains; `forward_record` also returns the record of the step;
 - `vjp(S, Bm, sig, eps, G, cot_S, acc_G)` -> (cotangent of S, acc_G + cotangent of G): the
   step's vector-Jacobian product (torch.func.vjp), recomputing the step inside the kernel.
-`_adjoint.py` chains them into a reverse-mode rollout. Packing matters: the per-call cost of
+`_adjoint.py` chains them into a reverse-mode rollout. Loops call them inside
+`Engine.unguarded` (guards checked on the first call only). Packing matters: the per-call cost of
 a compiled function grows with its number of tensor arguments and outputs (guards, output
 allocation), and at a few hundred paths that cost, not arithmetic, sets the speed.
 
@@ -17,9 +18,10 @@ the same scenario reuse them (torch.compile guards on the config object's identi
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
@@ -90,6 +92,26 @@ class Engine:
     vjp: Callable
     cpp_wrapper: bool = False
 
+    @contextlib.contextmanager
+    def unguarded(self, calls: dict[str, tuple]) -> Iterator[None]:
+        """Call each named function once with its example arguments, then skip dynamo's guards.
+
+        A compiled call first checks ~100 guards (shapes, strides, dtypes, the config object)
+        before it runs the kernel: ~15-35 us of the ~100-240 us a step costs at 256 paths
+        (measured on the 2-core CPU, example 1). Inside a rollout every call has the metadata of
+        the first one, so after one guarded call per function (which compiles if needed),
+        `torch.compiler.set_stance(skip_guard_eval_unsafe=True)` keeps only the guards that tell
+        cached graphs apart. The loop must only pass tensors like the examples (same shapes,
+        strides, dtypes, devices); eager engines need no warm-up and get a no-op context.
+        """
+        if self.name != "compiled":
+            yield
+            return
+        for fn, args in calls.items():
+            getattr(self, fn)(*args)
+        with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
+            yield
+
 
 def _make_pure(cfg: StepConfig):
     n = cfg.scenario.n
@@ -143,10 +165,19 @@ def get_engine(cfg: StepConfig, compile: bool, cpp_wrapper: bool | None = None) 
         eng = _CACHE.get(key)
         if eng is not None and eng.cfg.scenario is cfg.scenario:
             return eng
-        opts: dict = dict(dynamic=False, fullgraph=True)
-        if cpp:
-            opts["options"] = {"cpp_wrapper": True}
-        eng = Engine(cfg, "compiled", *(torch.compile(fn, **opts) for fn in _make_pure(cfg)), cpp_wrapper=cpp)
+        fwd, fwd_rec, vjp = _make_pure(cfg)
+        base = {"cpp_wrapper": True} if cpp else {}
+
+        def comp(fn, **options):
+            return torch.compile(fn, dynamic=False, fullgraph=True, options={**base, **options})
+
+        # VJP: keep every intermediate read more than once in a buffer instead of recomputing
+        # it in each consumer loop (inductor's realize_reads_threshold, default 4). The step's
+        # backward reads its forward values many times; recomputation made the VJP ~7x the
+        # forward's arithmetic. Measured, 2-core CPU, f64: VJP 342 -> 233 us at 256 paths,
+        # 4342 -> 2116 us at 4,096. The forward is a little slower with it (115 -> 123 us), so
+        # only the VJP gets it.
+        eng = Engine(cfg, "compiled", comp(fwd), comp(fwd_rec), comp(vjp, realize_reads_threshold=1), cpp_wrapper=cpp)
         _CACHE[key] = eng
         return eng
 

@@ -38,6 +38,7 @@ class FuzzyBasis:
         if not (self.width > 0):
             raise ScenarioError(f"FuzzyBasis.width = {self.width!r}; it must be > 0")
         object.__setattr__(self, "centres", c)
+        object.__setattr__(self, "_rows", c.tolist())  # Python floats: constants of the step
 
     @property
     def rules(self) -> int:
@@ -51,22 +52,27 @@ class FuzzyBasis:
         no overflow) and the cost at N·d multiply-adds. X: inputs along ``dim`` (size d);
         returns the rules along the same position (size N).
         """
-        c = self.centres.to(dtype=X.dtype, device=X.device)
         d = X.shape[dim]
-        if c.dim() == 1:
-            c = c[:, None].expand(c.shape[0], d)
-        if c.shape[1] != d:
-            raise ScenarioError(f"FuzzyBasis has centres for {c.shape[1]} inputs, X has {d} along dim {dim}")
+        c = self._centre_rows(d)  # Python floats: constants of the step, no tensor op on them
         Xf = X.movedim(dim, 0)  # (d, ...)
         scale = 1.0 / self.width**2
         cols = [Xf[j] for j in range(d)]
         logits = []
-        for lrule in range(c.shape[0]):
-            acc = float(c[lrule, 0]) * cols[0]
+        for row in c:
+            acc = row[0] * cols[0]
             for j in range(1, d):
-                acc = acc + float(c[lrule, j]) * cols[j]
-            logits.append(scale * acc - 0.5 * scale * float((c[lrule] ** 2).sum()))
+                acc = acc + row[j] * cols[j]
+            logits.append(scale * acc - 0.5 * scale * sum(v * v for v in row))
         return torch.stack(logits, dim=0).movedim(0, dim)
+
+    def _centre_rows(self, d: int) -> list[list[float]]:
+        """The centres as N rows of d Python floats."""
+        rows = self._rows
+        if isinstance(rows[0], float):  # one centre list for every input
+            return [[v] * d for v in rows]
+        if len(rows[0]) != d:
+            raise ScenarioError(f"FuzzyBasis has centres for {len(rows[0])} inputs, X has {d}")
+        return rows
 
     def phi(self, X: torch.Tensor, dim: int = -1) -> torch.Tensor:
         """Normalised firing strengths φ(X), eq. (74). X: (..., d) -> (..., N) (along ``dim``)."""

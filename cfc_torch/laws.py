@@ -106,7 +106,10 @@ def control_laws(
     Ks = torch.where(pos, K, torch.ones_like(K))  # sanitised before any division or root
     inv_a2 = 1.0 / (a * a)
     fuzzy_coef = 0.5 * theta * xi2 * xi / Ks * inv_a2  # θ̂ ξ³ / (2 a² K), times S below
-    common = -c * z - 0.75 * xi * Ks.pow(-1.0 / 3.0) + options.kb_rate_sign * xi * kb_dot / kb
+    # K^(-1/3) as exp(-log(K)/3): its derivative is then -K^(-1/3)/(3K), from the saved value,
+    # where pow's backward evaluates a second pow (pow was ~8 % of the fused VJP's time).
+    cbrt_inv = torch.exp(torch.log(Ks) * (-1.0 / 3.0))
+    common = -c * z - 0.75 * xi * cbrt_inv + options.kb_rate_sign * xi * kb_dot / kb
     quartic = 0.25 * xi * Ks  # the (1/4) ξ_i K_i term of (39), (53) (not in (25))
 
     alphas, wdots, S_rows = [], [], []

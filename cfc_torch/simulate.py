@@ -164,6 +164,7 @@ def simulate(
         if dtype is not None and noise.dtype != dtype:
             raise NoiseError(f"noise has dtype {noise.dtype} but dtype = {dtype}; cast the noise or drop dtype")
         dtype = noise.dtype
+        noise = noise.contiguous()  # the compiled loop passes rows like its first (contiguous) one
         device = noise.device if device is None else torch.device(device)
         if noise.device != device:
             raise NoiseError(f"noise is on {noise.device} but device = {device}; move the noise or drop device")
@@ -215,7 +216,11 @@ def simulate(
         S, Bm = pack_state(state)
         G = pack_gains(g).contiguous()
         k = 0
-        with torch.no_grad():
+        eps0 = torch.zeros(M, sc.plant.r, dtype=dtype, device=device)
+        warm = {"forward": (S, Bm, sig[0], eps0, G)}
+        if record_every is not None:
+            warm["forward_record"] = warm["forward"]
+        with torch.no_grad(), eng.unguarded(warm):
             while k < steps:
                 k1 = min(steps, k + BLOCK)
                 eps = noise[k:k1] if stream is None else stream.take(k1 - k)

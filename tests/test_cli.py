@@ -177,6 +177,26 @@ def test_verify_happy_and_bad(tmp_path, safe_gains, capsys):
     assert "infeasible" in capsys.readouterr().err
 
 
+def test_ctrl_c_while_the_tuner_sets_up_is_a_clean_interrupt(tmp_path, monkeypatch, capsys):
+    # The window between the start-choice checkpoint and the tuner's own handler (a real
+    # SIGINT once landed in torch's import inside the optimiser's construction).
+    from tuning import optimise
+
+    real = optimise._make_optimizer
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(optimise, "_make_optimizer", interrupted)
+    assert cli.tune_main([*TINY, "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted after iteration 0" in err and "--resume" in err
+    monkeypatch.setattr(optimise, "_make_optimizer", real)
+    assert cli.tune_main([*TINY, "--out", str(out), "--resume"]) in (0, 3)
+    assert (out / "gains.json").is_file()
+
+
 @pytest.mark.slow
 def test_real_sigint_and_resume(tmp_path):
     """A real Ctrl-C (SIGINT) to the console script, then --resume, equals an uninterrupted run."""

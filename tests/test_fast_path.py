@@ -76,6 +76,45 @@ def test_adjoint_segment_length_does_not_change_the_gradient(scenario):
         torch.testing.assert_close(o, out[0], rtol=1e-12, atol=1e-14)
 
 
+def test_two_rollouts_alive_at_once_keep_their_own_states(scenario):
+    # A finished backward hands its state store to the next rollout (cfc_torch._adjoint._SPARE):
+    # two rollouts whose backward has not run yet must not share it.
+    from cfc_torch import _adjoint
+
+    kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, record_every=None, compile=True)
+    alone = []
+    for seed in (11, 12):
+        leaves, G = _gains(scenario, True)
+        _cost(C.simulate(scenario, G, seed=seed, **kw)).backward()
+        alone.append(leaves["c"].grad.clone())
+    assert _adjoint._SPARE, "a finished backward should leave its store as the spare"
+    leaves, G = _gains(scenario, True)
+    both = _cost(C.simulate(scenario, G, seed=11, **kw)) + _cost(C.simulate(scenario, G, seed=12, **kw))
+    both.backward()
+    torch.testing.assert_close(leaves["c"].grad, alone[0] + alone[1], rtol=1e-12, atol=1e-14)
+    leaves, G = _gains(scenario, True)
+    _cost(C.simulate(scenario, G, seed=11, **kw)).backward()  # reuses the spare store
+    assert torch.equal(leaves["c"].grad, alone[0])
+    C.release_workspace()
+    assert not _adjoint._SPARE
+
+
+def test_one_engine_serves_several_path_counts_and_strided_noise(scenario):
+    # Compiled loops skip dynamo's guards after one guarded call (Engine.unguarded); calls with
+    # another number of paths, and noise that is not contiguous, must still pick the right graph.
+    kw = dict(t_final=0.04, record_every=None)
+    with torch.no_grad():
+        for M in (3, 5, 3):
+            eps = C.make_noise(40, M, seed=M, dtype=torch.float64)
+            strided = eps.transpose(0, 1).contiguous().transpose(0, 1)  # same values, other strides
+            assert not strided.is_contiguous()
+            fast = C.simulate(scenario, scenario.paper_gains, noise=strided, compile=True, **kw)
+            plain = C.simulate(scenario, scenario.paper_gains, noise=eps, **kw)
+            assert fast.engine == "compiled"
+            torch.testing.assert_close(fast.int_e2, plain.int_e2, rtol=1e-10, atol=1e-12)
+            torch.testing.assert_close(fast.peak_x, plain.peak_x, rtol=1e-10, atol=1e-12)
+
+
 def test_auto_segment_stores_all_states_only_within_the_budget(scenario, monkeypatch):
     from cfc_torch import _adjoint
     from cfc_torch.simulate import _initial_state
