@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One 30 s gradient case, run alternately with an earlier commit and with the working tree,
 # on the same machine at the same time (the VM's speed drifts by up to 1.6x between runs, so
-# only side-by-side figures compare). Prints each run and the ratio of the medians.
+# only side-by-side figures compare). Prints each run and the ratio of the medians. A commit
+# without the spare state store (before 2efa097) pays a fresh store in every gradient, as in its
+# tuner; the working tree reports its second gradient in a row (the spare reused).
 #
 #   bash benchmarks/compare_commits.sh REV [PATHS] [HORIZON_S] [DTYPE] [REPEATS]
 #   e.g. bash benchmarks/compare_commits.sh d29a031 256 30.0 float64 2
