@@ -466,9 +466,6 @@ def tune(
     labels = space.labels()
     fd_index = [i for name, sl in space.layout() if name in s.zeroth_order for i in range(sl.start, sl.stop)]
     theta = state["theta"].detach().clone().requires_grad_(True)
-    opt = _make_optimizer(s, theta)
-    if state["optimizer"] is not None:
-        opt.load_state_dict(state["optimizer"])
 
     def snapshot() -> dict[str, Any]:
         snap = dict(state)
@@ -481,6 +478,10 @@ def tune(
 
     t_start = time.perf_counter() - state["wall_s"]
     try:
+        # Inside the Ctrl-C handler: building the optimiser imports torch._dynamo (seconds).
+        opt = _make_optimizer(s, theta)
+        if state["optimizer"] is not None:
+            opt.load_state_dict(state["optimizer"])
         if state["start_check"] is None:
             entry = start_check if start_check is not None else check([space.to_gains(state["theta"])])[0]
             state["start_check"] = entry

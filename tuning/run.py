@@ -198,11 +198,6 @@ def run_job(
                       start_check=start_check)
     except TuningInterrupted as exc:
         raise TuningInterrupted(exc.iteration, str(ckpt_path)) from None
-    except KeyboardInterrupt:
-        # Ctrl-C while tune() was still setting up (before its own handler): the checkpoint
-        # on disk is the last one saved, as for an interrupt inside the loop.
-        done = 0 if ckpt["tuner"] is None else int(ckpt["tuner"]["iteration"])
-        raise TuningInterrupted(done, str(ckpt_path)) from None
     ckpt["phase"] = "tuned"
     save()
 
