@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["clopper_pearson_upper", "paths_needed", "tail_exceedance"]
+__all__ = ["clopper_pearson_upper", "paths_needed", "tail_exceedance", "tail_k"]
 
 
 def _binom_cdf(k: int, n: int, p: float) -> float:
@@ -62,6 +62,11 @@ def paths_needed(p_max: float, confidence: float = 0.95) -> int:
     return math.ceil(math.log(1.0 - confidence) / math.log1p(-p_max))
 
 
+def tail_k(n: int) -> int:
+    """Exceedances `tail_exceedance` uses by default for n paths: max(10, n // 25)."""
+    return max(10, n // 25)
+
+
 def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: float = 1.0) -> float:
     """Estimated P(R >= level) for a path's worst ratio R, from the largest ratios of n paths.
 
@@ -85,7 +90,7 @@ def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: fl
         top: the largest per-path ratios (any order; at least k + 1 of them, or all n; when
             more than k reach the level, pass all of those, since their count is the answer).
         n: paths the ratios came from.
-        k: exceedances used (default max(10, n // 25)).
+        k: exceedances used (default `tail_k(n)` = max(10, n // 25)).
         level: the bound, as a ratio (1: the constraint itself).
 
     Returns:
@@ -98,7 +103,7 @@ def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: fl
         raise ValueError(f"tail_exceedance: {len(vals)} ratios for n = {n} paths; give at most n")
     if any(not math.isfinite(v) for v in vals):
         vals = [v if math.isfinite(v) else math.inf for v in vals]
-    k = max(10, n // 25) if k is None else k
+    k = tail_k(n) if k is None else k
     k = min(k, len(vals) - 1)
     if k < 2:
         raise ValueError(f"tail_exceedance needs at least 3 ratios (got {len(vals)}); run more paths")

@@ -236,7 +236,7 @@ class _Accumulator:
         """cfc_torch.tail_exceedance of the worst ratios (None with fewer than 100 paths)."""
         if self.paths < 100:
             return None
-        k = max(10, self.paths // 25)
+        k = cfc_torch.stats.tail_k(self.paths)
         hits = int(sum(int((w >= 1.0).sum()) for w in self.worst))
         # Every ratio at or beyond the bound, too: past k of them their count is the estimate.
         return cfc_torch.tail_exceedance(self.top(max(k + 1, hits)), self.paths, k=k)
