@@ -98,11 +98,11 @@ def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: fl
     """
     if not (isinstance(n, int) and n >= 1):
         raise ValueError(f"n = {n!r}: the number of paths must be an int >= 1")
-    vals = sorted((float(v) for v in top), reverse=True)
+    # A non-finite ratio (a diverged path) counts as beyond every bound; mapped before sorting,
+    # since NaN has no place in a sort order.
+    vals = sorted((v if math.isfinite(v) else math.inf for v in map(float, top)), reverse=True)
     if len(vals) > n:
         raise ValueError(f"tail_exceedance: {len(vals)} ratios for n = {n} paths; give at most n")
-    if any(not math.isfinite(v) for v in vals):
-        vals = [v if math.isfinite(v) else math.inf for v in vals]
     k = tail_k(n) if k is None else k
     k = min(k, len(vals) - 1)
     if k < 2:

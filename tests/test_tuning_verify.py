@@ -1,6 +1,7 @@
 """tuning.verify and tuning.seeds: statistics, disjoint seeds, counts, refusal of infeasible scenarios."""
 
 import dataclasses
+import math
 
 import pytest
 
@@ -125,6 +126,15 @@ def test_tail_exceedance_recovers_an_exponential_tail():
     assert est < hit < 1 / len(r)
     many = [1.5] * 900 + top[:100]  # more than k = n/25 = 800 beyond the bound: the plain fraction
     assert cfc_torch.tail_exceedance(many, len(r)) == pytest.approx(900 / len(r))
+
+
+def test_tail_exceedance_counts_a_nan_ratio_as_beyond_the_bound():
+    top = [0.9 - 0.01 * i for i in range(30)]
+    with_inf = cfc_torch.tail_exceedance([math.inf, *top[:-1]], 300, k=10)
+    for at in (0, 5, 29):  # wherever the NaN sits in the input
+        vals = top[:-1]
+        vals.insert(at, math.nan)
+        assert cfc_torch.tail_exceedance(vals, 300, k=10) == with_inf
 
 
 def test_tail_exceedance_rejects_bad_input():
