@@ -42,6 +42,14 @@ def _widths(n: int) -> dict[str, int]:
 
 
 def _pack_fields(fields) -> torch.Tensor:
+    """One (D, P, M) tensor from the fields: (w, P, M) tensors, (P, M) rows or tuples of rows.
+
+    Rows go in with one stack, so that under torch.compile each row is computed straight into
+    its slice of the output (a field stacked first would be copied once more).
+    """
+    fields = list(fields)
+    if all(isinstance(f, tuple) or f.dim() == 2 for f in fields):
+        return torch.stack([r for f in fields for r in (f if isinstance(f, tuple) else (f,))], dim=0)
     return torch.cat([t if t.dim() == 3 else t[None] for t in fields], dim=0)
 
 
@@ -51,6 +59,24 @@ def _unpack_fields(S: torch.Tensor, n: int) -> tuple[torch.Tensor, ...]:
     for f, wdt in _widths(n).items():
         out.append(S[at : at + wdt] if f in _CHANNEL_FIELDS else S[at])
         at += wdt
+    return tuple(out)
+
+
+def _group_rows(rows: tuple[torch.Tensor, ...], n: int) -> tuple:
+    """The D rows of S as LoopState's float fields (channel fields as tuples of rows)."""
+    out, at = [], 0
+    for f, wdt in _widths(n).items():
+        out.append(tuple(rows[at : at + wdt]) if f in _CHANNEL_FIELDS else rows[at])
+        at += wdt
+    return tuple(out)
+
+
+def _flat_rows(state: LoopState) -> tuple[torch.Tensor, ...]:
+    """A LoopState with channel fields as tuples of rows (step(stack=False)) -> its D float rows."""
+    out = []
+    for f in FLOAT_FIELDS:
+        v = getattr(state, f)
+        out.extend(v if isinstance(v, tuple) else (v,))
     return tuple(out)
 
 
@@ -117,7 +143,7 @@ def _make_pure(cfg: StepConfig):
     n = cfg.scenario.n
 
     def forward(S, Bm, sig, eps, G):
-        st, _ = step(unpack_state(S, Bm, n), sig, eps, unpack_gains(G, n), cfg)
+        st, _ = step(unpack_state(S, Bm, n), sig, eps, unpack_gains(G, n), cfg, stack=False)
         return pack_state(st)
 
     def forward_record(S, Bm, sig, eps, G):
@@ -125,16 +151,17 @@ def _make_pure(cfg: StepConfig):
         return (*pack_state(st), *rec)
 
     def vjp(S, Bm, sig, eps, G, cot, acc):
-        # Differentiate w.r.t. the unpacked fields, not the packed S: the backward of ~20
-        # slices of one tensor would be ~20 full-size slice-scatters per step (measured: the
-        # VJP ran ~2x slower packed). Inputs and outputs stay packed for the call overhead.
-        def f(fields_, gains_):
-            st, _ = step(_join(fields_, Bm), sig, eps, gains_, cfg)
-            return tuple(getattr(st, k) for k in FLOAT_FIELDS)
+        # Differentiate w.r.t. the rows of S, not S itself: the backward of ~30 slices of one
+        # tensor would be that many full-size slice-scatters per step (measured: ~2x slower).
+        # Rows in, rows out, so the step's backward stays one loop over the paths, each
+        # cotangent row written straight into its slice of the packed output.
+        def f(rows, gains_):
+            st, _ = step(_join(_group_rows(rows, n), Bm), sig, eps, gains_, cfg, stack=False)
+            return _flat_rows(st)
 
-        _, pullback = torch.func.vjp(f, _unpack_fields(S, n), unpack_gains(G, n))
-        cot_fields, cot_gains = pullback(_unpack_fields(cot, n))
-        return _pack_fields(cot_fields), acc + pack_gains(cot_gains)
+        _, pullback = torch.func.vjp(f, S.unbind(0), unpack_gains(G, n))
+        cot_rows, cot_gains = pullback(cot.unbind(0))
+        return torch.stack(cot_rows, 0), acc + pack_gains(cot_gains)
 
     return forward, forward_record, vjp
 

@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import torch
 
-from .laws import control_laws
+from .laws import law_rows
 from .scenario import Scenario
 
 __all__ = ["LoopState", "StepConfig", "step", "SIG_COLUMNS"]
@@ -90,38 +90,65 @@ class StepConfig:
     brownian_bridge: bool
 
 
-def _all_finite(*ts: torch.Tensor, limit: float | None = None) -> torch.Tensor:
+def _all_ok(rows, limit: float | None = None) -> torch.Tensor:
+    """Elementwise: every row finite (or, with ``limit``, |row| <= limit; NaN fails both)."""
     ok = None
-    for t in ts:
-        good = torch.isfinite(t) if limit is None else (t.abs() <= limit)  # NaN fails both
-        good = good.all(dim=0)
+    for t in rows:
+        good = torch.isfinite(t) if limit is None else (t.abs() <= limit)
         ok = good if ok is None else ok & good
     return ok
 
 
+def _rows(field) -> tuple[torch.Tensor, ...]:
+    """A channel field, given as a (w, *B) tensor or as a tuple of w rows, as rows."""
+    return field if isinstance(field, tuple) else field.unbind(0)
+
+
+def _whole(field) -> torch.Tensor:
+    """A channel field as one (w, *B) tensor."""
+    return torch.stack(field, 0) if isinstance(field, tuple) else field
+
+
+def _sum(rows):
+    out = rows[0]
+    for t in rows[1:]:
+        out = out + t
+    return out
+
+
 def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: tuple[torch.Tensor, ...],
-         cfg: StepConfig, final: bool = False) -> tuple[LoopState, Record]:
+         cfg: StepConfig, final: bool = False, stack: bool = True) -> tuple[LoopState, Record]:
     """Advance from index k to k+1 (or, with final=True, only evaluate index k).
 
     Args:
-        state: the carry at t_k (channels first).
+        state: the carry at t_k (channels first; a channel field may also be a tuple of rows).
         sig: signal row at t_k, shape (cols,) (see SIG_COLUMNS).
         eps: standard normal noise ε_k, shape (paths, r); ΔW_k = sqrt(dt) ε_k, shared over P.
             Unused (may be None) when final=True.
         gains: (c, a, gamma, sigma) shaped (n, P, 1), then (zeta, zeta_m) shaped (P, 1).
+        stack: False returns the new carry's channel fields as tuples of rows (P, M), for the
+            engine to pack all rows with one concatenation (one copy less per row).
+
+    The carry's channel fields are split into rows and every formula is written row by row
+    and elementwise (sums and any/all over channels as chains of + and |/&, no channel axis,
+    no stack until the new carry is assembled): under torch.compile the step is then one loop
+    over the paths with its intermediates in registers (issue 4).
     """
     sc = cfg.scenario
     n = sc.n
     col = SIG_COLUMNS(n)
     t = sig[col["t"]][0]
     xd, xd_dot = sig[col["xd"]][0], sig[col["xd_dot"]][0]
-    kb, kb_dot, kc = (sig[col[k]].reshape(n, 1, 1) for k in ("kb", "kb_dot", "kc"))
+    kb, kb_dot, kc = (sig[col[k]].unbind(0) for k in ("kb", "kb_dot", "kc"))
     w_int, w_late = sig[col["w_int"]][0], sig[col["w_late"]][0]
-    x, w, z2, r, th = state.x, state.w, state.z2, state.r, state.theta
+    X, W, Z2, R, TH = (_rows(f) for f in (state.x, state.w, state.z2, state.r, state.theta))
+    c, a, gamma, sigma = (g.unbind(0) for g in gains[:4])
+    zeta, zeta_m = gains[4], gains[5]
 
-    laws = control_laws(x, w, z2, r, th, xd, xd_dot, kb, kb_dot, gains, sc.command_filter, sc.fuzzy, sc.options)
+    laws = law_rows(X, W, Z2, R, TH, xd, xd_dot, kb, kb_dot, (c, a, gamma, sigma, zeta, zeta_m),
+                    sc.command_filter, sc.fuzzy, sc.options)
     alive = ~state.failed
-    state_ok = _all_finite(x, w, z2, r, th, limit=cfg.state_limit)
+    state_ok = _all_ok((*X, *W, *Z2, *R, *TH), limit=cfg.state_limit)
     v_finite = torch.isfinite(laws.v)
     ok_now = laws.barrier_ok & v_finite & state_ok
     bad_now = alive & ~ok_now
@@ -129,23 +156,32 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     zero = torch.zeros_like(laws.v)
     v = torch.where(alive_now, torch.where(v_finite, laws.v, zero), zero)
     u = sc.dead_zone(v)
-    e = x[0] - xd
+    e = X[0] - xd
 
     # Constraint check at t_k (SPEC §6): |x_i| >= kc_i, or a failure at this index.
-    ax = x.abs()
-    axi = laws.xi.abs()
-    q_x = ax / kc
-    q_xi = axi / kb
-    over = (q_x >= 1.0).any(dim=0)
+    ax = [xr.abs() for xr in X]
+    axi = [xr.abs() for xr in laws.xi]
+    q_x = [ax[i] / kc[i] for i in range(n)]
+    q_xi = [axi[i] / kb[i] for i in range(n)]
+    over = q_x[0] >= 1.0
+    for q in q_x[1:]:
+        over = over | (q >= 1.0)
     hit = over | bad_now
 
     # Running summaries: integrals over paths alive at t_k, maxima over paths not failed before t_k.
     dt = cfg.dt
-    wa = alive_now.to(x.dtype) * (w_int * dt)
+    wa = alive_now.to(e.dtype) * (w_int * dt)
     e2, u2, v2 = e * e, u * u, v * v
     onset = cfg.barrier_onset
-    bx = (torch.relu(q_x - onset) ** 2).sum(0)
-    bxi = (torch.relu(q_xi - onset) ** 2).sum(0)
+    bx = _sum([torch.relu(q - onset) ** 2 for q in q_x])
+    bxi = _sum([torch.relu(q - onset) ** 2 for q in q_xi])
+
+    def pack(rows):
+        return torch.stack(rows, 0) if stack else tuple(rows)
+
+    def run_max(old: torch.Tensor, rows, fn):
+        return pack([torch.where(alive, fn(o, r_), o) for o, r_ in zip(_rows(old), rows, strict=True)])
+
     new = dict(
         int_e2=state.int_e2 + wa * e2,
         int_e2_late=state.int_e2_late + wa * w_late * e2,
@@ -156,13 +192,14 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
         max_abs_e=torch.where(alive, torch.maximum(state.max_abs_e, e.abs()), state.max_abs_e),
         max_abs_u=torch.where(alive, torch.maximum(state.max_abs_u, u.abs()), state.max_abs_u),
         max_abs_v=torch.where(alive, torch.maximum(state.max_abs_v, v.abs()), state.max_abs_v),
-        peak_x=torch.where(alive, torch.maximum(state.peak_x, q_x), state.peak_x),
-        peak_xi=torch.where(alive, torch.maximum(state.peak_xi, q_xi), state.peak_xi),
-        min_margin_x=torch.where(alive, torch.minimum(state.min_margin_x, kc - ax), state.min_margin_x),
-        min_margin_xi=torch.where(alive, torch.minimum(state.min_margin_xi, kb - axi), state.min_margin_xi),
+        peak_x=run_max(state.peak_x, q_x, torch.maximum),
+        peak_xi=run_max(state.peak_xi, q_xi, torch.maximum),
+        min_margin_x=run_max(state.min_margin_x, [kc[i] - ax[i] for i in range(n)], torch.minimum),
+        min_margin_xi=run_max(state.min_margin_xi, [kb[i] - axi[i] for i in range(n)], torch.minimum),
     )
-    w_full = torch.cat([xd.expand(1, *x.shape[1:]), w], dim=0)
-    rec = Record(x=x, xi=laws.xi, r=r, theta=th, w=w_full, v=v, u=u)
+    B = e.shape
+    rec = Record(x=_whole(state.x), xi=torch.stack(laws.xi, 0), r=_whole(state.r), theta=_whole(state.theta),
+                 w=torch.stack([xd.expand(B), *W], 0), v=v, u=u)
 
     failed = state.failed | bad_now
     t_now = t.expand_as(state.t_failed)
@@ -174,21 +211,29 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
                               **new), rec
 
     # Euler / Euler-Maruyama candidate, derivatives at s_k (SPEC §4 step 4).
-    zeta, zeta_m = gains[4], gains[5]
-    B = x.shape[1:]
-    x_rows = x.reshape(n, -1).t()  # (paths, n) view for the user's plant (eq. 1)
-    f = sc.plant.drift(t, x_rows).t().reshape(n, *B)
-    h = sc.plant.diffusion(t, x_rows)  # (P*M, n, r)
-    dW = eps * (dt**0.5)  # (M, r)
-    M = dW.shape[0]
-    noise = (h.reshape(-1, M, n, sc.plant.r) * dW[None, :, None, :]).sum(-1)  # (P, M, n)
-    noise = noise.permute(2, 0, 1)
-    chain = torch.cat([x[1:], u[None]], dim=0)
-    x_c = x + (chain + f) * dt + noise
-    w_c, z2_c = sc.command_filter.update(w, z2, laws.alpha[:-1], laws.wdot[1:], zeta, zeta_m, dt)
-    r_c = r + dt * laws.r_dot
-    th_c = th + dt * laws.theta_dot
-    cand_ok = _all_finite(x_c, w_c, z2_c, r_c, th_c)
+    nr = sc.plant.r
+    # The user's plant (eq. 1) sees x as (paths, n): a transposed view of the channels-first
+    # carry, one view per call, and its outputs are read back channels first, (n, *B) and
+    # (n, r, *B). The gradients then stay in rows: a (paths, n) buffer anywhere in the backward
+    # (e.g. one view shared by drift and diffusion, whose gradients add up in that layout) made
+    # the fused VJP strided, and inductor then gave up vectorising it.
+    xs = _whole(state.x).reshape(n, -1)
+    f = sc.plant.drift(t, xs.t()).t().reshape(n, *B).unbind(0)
+    h = sc.plant.diffusion(t, xs.t()).permute(1, 2, 0).reshape(n, nr, *B)
+    dW = eps * (dt**0.5)  # (M, r), shared over P
+    x_c = []
+    for i in range(n):
+        noise = _sum([h[i, j] * dW[:, j] for j in range(nr)])
+        chain = X[i + 1] if i < n - 1 else u
+        x_c.append(X[i] + (chain + f[i]) * dt + noise)
+    w_c, z2_c = [], []
+    for j in range(n - 1):
+        wj, zj = sc.command_filter.update(W[j], Z2[j], laws.alpha[j], laws.wdot[j + 1], zeta, zeta_m, dt)
+        w_c.append(wj)
+        z2_c.append(zj)
+    r_c = [R[i] + dt * laws.r_dot[i] for i in range(n)]
+    th_c = [TH[i] + dt * laws.theta_dot[i] for i in range(n)]
+    cand_ok = _all_ok((*x_c, *w_c, *z2_c, *r_c, *th_c))
     alive_next = alive_now & cand_ok
     late_fail = alive_now & ~cand_ok
     t_failed = torch.where(late_fail, t_now + dt, t_failed)
@@ -203,25 +248,27 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
         # Probability that x_i crossed ±kc_i between t_k and t_{k+1} given both ends inside
         # (Gobet 2000; NUMERICS.md): p = exp(-2 d_k d_{k+1} / (σ_i² h)), σ_i² = Σ_j h_ij².
         with torch.no_grad():
-            var = ((h * h).sum(-1) * dt).reshape(-1, M, n).permute(2, 0, 1)  # (n, P, M)
-            var_s = torch.where(var > 0, var, torch.ones_like(var))
-            x0d, x1d = x.detach(), x_c.detach()
             p_tot = torch.zeros_like(e)
-            for sgn in (1.0, -1.0):
-                d0 = kc - sgn * x0d
-                d1 = kc - sgn * x1d
-                inside = (d0 > 0) & (d1 > 0) & (var > 0)
-                arg = torch.where(inside, -2.0 * d0 * d1 / var_s, torch.full_like(d0, -torch.inf))
-                p_tot = p_tot + torch.exp(arg).sum(0)
+            for i in range(n):
+                var = _sum([h[i, j] * h[i, j] for j in range(nr)]) * dt
+                var_s = torch.where(var > 0, var, torch.ones_like(var))
+                x0d, x1d = X[i].detach(), x_c[i].detach()
+                for sgn in (1.0, -1.0):
+                    d0 = kc[i] - sgn * x0d
+                    d1 = kc[i] - sgn * x1d
+                    inside = (d0 > 0) & (d1 > 0) & (var > 0)
+                    arg = torch.where(inside, -2.0 * d0 * d1 / var_s, torch.full_like(d0, -torch.inf))
+                    p_tot = p_tot + torch.exp(arg)
             p_tot = torch.clamp(p_tot, max=1.0 - 1e-12)
             keep = alive_now & ~hit & ~state.violated
             log_surv = torch.where(keep, log_surv + torch.log1p(-p_tot), log_surv)
     new["log_survival"] = log_surv
 
+    def carry(cand, old):
+        return pack([torch.where(alive_next, cr, o) for cr, o in zip(cand, old, strict=True)])
+
     nxt = state._replace(
-        x=torch.where(alive_next, x_c, x), w=torch.where(alive_next, w_c, w),
-        z2=torch.where(alive_next, z2_c, z2), r=torch.where(alive_next, r_c, r),
-        theta=torch.where(alive_next, th_c, th),
+        x=carry(x_c, X), w=carry(w_c, W), z2=carry(z2_c, Z2), r=carry(r_c, R), theta=carry(th_c, TH),
         failed=failed, t_failed=t_failed, violated=violated, t_violated=t_violated, **new,
     )
     return nxt, rec

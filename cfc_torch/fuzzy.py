@@ -52,18 +52,20 @@ class FuzzyBasis:
         no overflow) and the cost at N·d multiply-adds. X: inputs along ``dim`` (size d);
         returns the rules along the same position (size N).
         """
-        d = X.shape[dim]
-        c = self._centre_rows(d)  # Python floats: constants of the step, no tensor op on them
-        Xf = X.movedim(dim, 0)  # (d, ...)
+        cols = X.movedim(dim, 0).unbind(0)
+        return torch.stack(self.logit_rows(cols), dim=0).movedim(0, dim)
+
+    def logit_rows(self, cols: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        """The N logits L_l of `log_memberships`, from the d inputs given as separate tensors."""
+        c = self._centre_rows(len(cols))  # Python floats: constants of the step, no tensor op on them
         scale = 1.0 / self.width**2
-        cols = [Xf[j] for j in range(d)]
         logits = []
         for row in c:
             acc = row[0] * cols[0]
-            for j in range(1, d):
+            for j in range(1, len(cols)):
                 acc = acc + row[j] * cols[j]
             logits.append(scale * acc - 0.5 * scale * sum(v * v for v in row))
-        return torch.stack(logits, dim=0).movedim(0, dim)
+        return logits
 
     def _centre_rows(self, d: int) -> list[list[float]]:
         """The centres as N rows of d Python floats."""
@@ -79,12 +81,26 @@ class FuzzyBasis:
         return torch.softmax(self.log_memberships(X, dim), dim=dim)
 
     def S(self, X: torch.Tensor, dim: int = -1) -> torch.Tensor:
-        """S = Φ^T Φ = Σ_l φ_l² ∈ (0, 1]; X: inputs along ``dim`` -> that dim removed.
+        """S = Φ^T Φ = Σ_l φ_l² ∈ (0, 1]; X: inputs along ``dim`` -> that dim removed."""
+        return self.S_cols(X.movedim(dim, 0).unbind(0))
+
+    def S_cols(self, cols: Sequence[torch.Tensor]) -> torch.Tensor:
+        """S from the d inputs given as separate, broadcastable tensors (shape: their broadcast).
 
         With e_l = exp(L_l - max L): S = Σ e_l² / (Σ e_l)², N exponentials and no division by
-        zero (the largest e_l is 1).
+        zero (the largest e_l is 1). Rule by rule and elementwise, with no stacked rule axis and
+        no reduction over it, so that under torch.compile the whole step fuses into one loop over
+        the paths. S is unchanged when every L_l moves by the same amount, so the shift is
+        detached (its gradient is zero in exact arithmetic; detached, the backward skips it).
         """
-        L = self.log_memberships(X, dim).movedim(dim, 0)
-        e = torch.exp(L - L.max(dim=0).values)
-        tot = e.sum(0)
-        return (e * e).sum(0) / (tot * tot)
+        L = self.logit_rows(cols)
+        m = L[0]
+        for Ll in L[1:]:
+            m = torch.maximum(m, Ll)
+        m = m.detach()
+        tot = sq = None
+        for Ll in L:
+            el = torch.exp(Ll - m)
+            tot = el if tot is None else tot + el
+            sq = el * el if sq is None else sq + el * el
+        return sq / (tot * tot)

@@ -25,7 +25,7 @@ from ._errors import ScenarioError
 from .filters import CommandFilter
 from .fuzzy import FuzzyBasis
 
-__all__ = ["ControllerOptions", "LawsOutput", "control_laws"]
+__all__ = ["ControllerOptions", "LawsOutput", "LawRows", "control_laws", "law_rows"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,6 +62,19 @@ class LawsOutput(NamedTuple):
     barrier_ok: torch.Tensor  # (*B,) bool, every K_i > 0
 
 
+class LawRows(NamedTuple):
+    """`LawsOutput` channel by channel: lists of n tensors of shape B (n-1 for none here)."""
+
+    xi: list[torch.Tensor]
+    K: list[torch.Tensor]
+    alpha: list[torch.Tensor]
+    v: torch.Tensor
+    wdot: list[torch.Tensor]
+    r_dot: list[torch.Tensor]
+    theta_dot: list[torch.Tensor]
+    barrier_ok: torch.Tensor
+
+
 def control_laws(
     x: torch.Tensor,
     w: torch.Tensor,
@@ -93,46 +106,81 @@ def control_laws(
     A path whose K_i <= 0 gets K_i := 1 in every formula (flagged by ``barrier_ok``), so
     its values stay finite and no NaN reaches other paths or the gradients (NUMERICS.md).
     """
-    c, a, gamma, sigma, zeta, zeta_m = gains
     n = x.shape[0]
-    B = x.shape[1:]
-    w_full = torch.cat([xd.expand(1, *B), w], dim=0)  # w_1 = x_d (14)
-    z = x - w_full
-    xi = z - r
-    xi2 = xi * xi
-    K = kb**4 - xi2 * xi2
-    pos = K > 0
-    barrier_ok = pos.all(dim=0)
-    Ks = torch.where(pos, K, torch.ones_like(K))  # sanitised before any division or root
-    inv_a2 = 1.0 / (a * a)
-    fuzzy_coef = 0.5 * theta * xi2 * xi / Ks * inv_a2  # θ̂ ξ³ / (2 a² K), times S below
-    # K^(-1/3) as exp(-log(K)/3): its derivative is then -K^(-1/3)/(3K), from the saved value,
-    # where pow's backward evaluates a second pow (pow was ~8 % of the fused VJP's time).
-    cbrt_inv = torch.exp(torch.log(Ks) * (-1.0 / 3.0))
-    common = -c * z - 0.75 * xi * cbrt_inv + options.kb_rate_sign * xi * kb_dot / kb
-    quartic = 0.25 * xi * Ks  # the (1/4) ξ_i K_i term of (39), (53) (not in (25))
 
-    alphas, wdots, S_rows = [], [], []
+    def rows(t: torch.Tensor, m: int = n) -> list[torch.Tensor]:
+        return list(t.expand(m, *t.shape[1:]).unbind(0)) if t.shape[0] == 1 else list(t.unbind(0))
+
+    c, a, gamma, sigma, zeta, zeta_m = gains
+    out = law_rows(rows(x), rows(w, n - 1), rows(z2, n - 1), rows(r), rows(theta), xd, xd_dot, rows(kb),
+                   rows(kb_dot), (rows(c), rows(a), rows(gamma), rows(sigma), zeta, zeta_m),
+                   command_filter, fuzzy, options)
+    B = torch.broadcast_shapes(*(t.shape for t in out.xi))
+    st = lambda ts: torch.stack([t.expand(B) for t in ts], dim=0)  # noqa: E731
+    return LawsOutput(xi=st(out.xi), K=st(out.K), alpha=st(out.alpha), v=out.v, wdot=st(out.wdot),
+                      r_dot=st(out.r_dot), theta_dot=st(out.theta_dot), barrier_ok=out.barrier_ok)
+
+
+def law_rows(
+    x: list[torch.Tensor],
+    w: list[torch.Tensor],
+    z2: list[torch.Tensor],
+    r: list[torch.Tensor],
+    theta: list[torch.Tensor],
+    xd: torch.Tensor,
+    xd_dot: torch.Tensor,
+    kb: list[torch.Tensor],
+    kb_dot: list[torch.Tensor],
+    gains: tuple,
+    command_filter: CommandFilter,
+    fuzzy: FuzzyBasis,
+    options: ControllerOptions,
+) -> LawRows:
+    """`control_laws` with every channel a separate tensor (what the step uses).
+
+    x, r, theta, kb, kb_dot: n tensors each; w, z2: n-1 (filters 2..n); gains: (c, a, gamma,
+    sigma) as n tensors each, then zeta, zeta_m. Every tensor broadcasts to the batch B.
+    Channel by channel and elementwise, with no stack and no reduction over a channel axis:
+    under torch.compile the step then fuses into one loop over the paths, its intermediates in
+    registers (a channel axis split it into ~20 loops and ~90 buffers; NUMERICS.md, issue 4).
+    """
+    c, a, gamma, sigma, zeta, zeta_m = gains
+    n = len(x)
+    w_full = [xd, *w]  # w_1 = x_d (14)
+    xi, K, Ks, alphas, wdots, r_dot, theta_dot = [], [], [], [], [], [], []
+    barrier_ok = None
     for i in range(n):
+        z_i = x[i] - w_full[i]
+        xi_i = z_i - r[i]
+        xi2 = xi_i * xi_i
+        K_i = kb[i] ** 4 - xi2 * xi2
+        pos = K_i > 0
+        barrier_ok = pos if barrier_ok is None else barrier_ok & pos
+        Ks_i = torch.where(pos, K_i, torch.ones_like(K_i))  # sanitised before any division or root
+        inv_a2 = 1.0 / (a[i] * a[i])
+        # K^(-1/3) as exp(-log(K)/3): its derivative is then -K^(-1/3)/(3K), from the saved value,
+        # where pow's backward evaluates a second pow (pow was ~8 % of the fused VJP's time).
+        cbrt_inv = torch.exp(torch.log(Ks_i) * (-1.0 / 3.0))
+        common = -c[i] * z_i - 0.75 * xi_i * cbrt_inv + options.kb_rate_sign * xi_i * kb_dot[i] / kb[i]
         if i == 0:
-            wdot_i = xd_dot.expand(B)
+            wdot_i = xd_dot
         else:
             wdot_i = command_filter.derivative(w[i - 1], z2[i - 1], alphas[i - 1], zeta, zeta_m)
-        S_i = fuzzy.S(torch.stack([x[i], w_full[i], wdot_i, xi[i]], dim=0), dim=0)
-        alpha_i = common[i] - fuzzy_coef[i] * S_i
-        alpha_i = alpha_i + (wdot_i if i == 0 else -quartic[i])  # ẋ_d in (25)
+        S_i = fuzzy.S_cols([x[i], w_full[i], wdot_i, xi_i])
+        alpha_i = common - 0.5 * theta[i] * xi2 * xi_i / Ks_i * inv_a2 * S_i  # θ̂ ξ³ S / (2 a² K)
+        # ẋ_d in (25); the (1/4) ξ_i K_i term of (39), (53)
+        alpha_i = alpha_i + wdot_i if i == 0 else alpha_i - 0.25 * xi_i * Ks_i
+        # (27), (41), (55): adaptation with σ-modification.
+        theta_dot.append(gamma[i] * (xi2 * xi2 * xi2) * S_i * 0.5 * inv_a2 / (Ks_i * Ks_i) - sigma[i] * theta[i])
+        xi.append(xi_i)
+        K.append(K_i)
+        Ks.append(Ks_i)
         alphas.append(alpha_i)
         wdots.append(wdot_i)
-        S_rows.append(S_i)
-    alpha = torch.stack(alphas, dim=0)
-    wdot = torch.stack(wdots, dim=0)
-    S = torch.stack(S_rows, dim=0)
-    v = alpha[n - 1] / options.m_hat
-
+    v = alphas[n - 1] / options.m_hat
     # (26), (40), (54): compensation signals; the chain term uses w_{i+1} and r_{i+1} at step k.
-    r_dot_head = (w_full[1:] - alpha[:-1] + r[1:]) - c[:-1] * r[:-1]
-    r_dot = torch.cat([r_dot_head, -c[-1:] * r[-1:]], dim=0)
-    # (27), (41), (55): adaptation with σ-modification.
-    theta_dot = gamma * (xi2 * xi2 * xi2) * S * 0.5 * inv_a2 / (Ks * Ks) - sigma * theta
-    return LawsOutput(xi=xi, K=K, alpha=alpha, v=v, wdot=wdot, r_dot=r_dot, theta_dot=theta_dot,
-                      barrier_ok=barrier_ok)
+    for i in range(n - 1):
+        r_dot.append((w_full[i + 1] - alphas[i] + r[i + 1]) - c[i] * r[i])
+    r_dot.append(-c[n - 1] * r[n - 1])
+    return LawRows(xi=xi, K=K, alpha=alphas, v=v, wdot=wdots, r_dot=r_dot, theta_dot=theta_dot,
+                   barrier_ok=barrier_ok)
