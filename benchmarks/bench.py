@@ -197,10 +197,15 @@ def main() -> None:
             row["torchsde_f64"] = torchsde_forward(M, max(50, steps // 5))
         report["forward"].append(row)
         _print_forward(row)
-    for th in (1, 2) if a.only != "gradient" else ():
-        r = _sub(["--forward-case", "4096", str(600 if quick else 1500), "float64", str(th)], th)
-        report["threads"].append({"threads": th, **r})
-        print(f"threads={th}: compiled f64 4096 paths: {r.get('path_steps_per_s', float('nan')) / 1e6:.3f} M path-steps/s")
+    numpy_4096 = next((row.get("numpy_f64", {}).get("path_steps_per_s") for row in report["forward"]
+                       if row["paths"] == 4096), None)
+    for dtn in ("float64", "float32") if a.only != "gradient" else ():
+        for th in (1, 2):
+            r = _sub(["--forward-case", "4096", str(600 if quick else 1500), dtn, str(th)], th)
+            report["threads"].append({"threads": th, "dtype": dtn, **r})
+            v = r.get("path_steps_per_s", float("nan"))
+            vs = f" ({v / numpy_4096:.1f}x the NumPy loop)" if numpy_4096 else ""
+            print(f"threads={th}: compiled {dtn} 4096 paths: {v / 1e6:.3f} M path-steps/s{vs}")
     T = 10.0 if quick else 30.0
     # (paths, dtype, engine, segment, C++ wrapper). "auto": every state kept when they fit in
     # cfc_torch._adjoint.STORE_ALL_BYTES, else segments of 100 (the default); 100: always

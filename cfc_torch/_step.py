@@ -131,8 +131,9 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
 
     The carry's channel fields are split into rows and every formula is written row by row
     and elementwise (sums and any/all over channels as chains of + and |/&, no channel axis,
-    no stack until the new carry is assembled): under torch.compile the step is then one loop
-    over the paths with its intermediates in registers (issue 4).
+    no stack until the new carry is assembled): under torch.compile the forward step is then
+    one vectorised loop over the paths whose intermediates never go to a tensor buffer (with a
+    channel axis inductor made ~20 loops and ~90 buffers of it; issue 4).
     """
     sc = cfg.scenario
     n = sc.n

@@ -141,8 +141,7 @@ def law_rows(
     x, r, theta, kb, kb_dot: n tensors each; w, z2: n-1 (filters 2..n); gains: (c, a, gamma,
     sigma) as n tensors each, then zeta, zeta_m. Every tensor broadcasts to the batch B.
     Channel by channel and elementwise, with no stack and no reduction over a channel axis:
-    under torch.compile the step then fuses into one loop over the paths, its intermediates in
-    registers (a channel axis split it into ~20 loops and ~90 buffers; NUMERICS.md, issue 4).
+    under torch.compile the step then fuses into one loop over the paths (see `step`).
     """
     c, a, gamma, sigma, zeta, zeta_m = gains
     n = len(x)

@@ -28,6 +28,12 @@ class Plant:
     Args:
         drift: ``f(t, x)``; t a 0-dim tensor (time, same dtype as x), x of shape (paths, n);
             returns (paths, n). Must be written in torch ops (it is differentiated).
+            Speed under torch.compile: x is a transposed view of the channels-first state, so
+            take its columns as ``x1, x2, x3 = x.T`` and return ``torch.stack([...], dim=0).T``
+            (as the presets do): the fused step and its VJP then stay in contiguous rows.
+            ``x.unbind(-1)`` and ``torch.stack(..., dim=-1)`` give the same results
+            (tests/test_plant_layout.py) with strided buffers, measured 5-25 % slower
+            forward at 4,096 paths.
         diffusion: ``h(t, x)``; same inputs; returns (paths, n, r), row i is h_i^T.
         n: number of states (>= 2).
         r: number of Wiener channels (>= 1).
