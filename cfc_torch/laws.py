@@ -63,7 +63,7 @@ class LawsOutput(NamedTuple):
 
 
 class LawRows(NamedTuple):
-    """`LawsOutput` channel by channel: lists of n tensors of shape B (n-1 for none here)."""
+    """`LawsOutput` channel by channel: lists of n tensors, each broadcastable to the batch B."""
 
     xi: list[torch.Tensor]
     K: list[torch.Tensor]
