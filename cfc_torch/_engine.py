@@ -49,34 +49,25 @@ def _pack_fields(fields) -> torch.Tensor:
     """
     fields = list(fields)
     if all(isinstance(f, tuple) or f.dim() == 2 for f in fields):
-        return torch.stack([r for f in fields for r in (f if isinstance(f, tuple) else (f,))], dim=0)
+        return torch.stack(_flat_rows(fields), dim=0)
     return torch.cat([t if t.dim() == 3 else t[None] for t in fields], dim=0)
 
 
-def _unpack_fields(S: torch.Tensor, n: int) -> tuple[torch.Tensor, ...]:
-    """Views of S, one per float field of LoopState (channels-first rows, or one row squeezed)."""
+def _flat_rows(fields) -> tuple[torch.Tensor, ...]:
+    """The rows of the fields, in order: a (P, M) row as itself, a tuple of rows as its rows."""
+    return tuple(r for f in fields for r in (f if isinstance(f, tuple) else (f,)))
+
+
+def _unpack_fields(S, n: int) -> tuple:
+    """One item per float field of LoopState, from S (D, P, M) or from the tuple of its D rows.
+
+    From S: views, channels-first (w, P, M) or one row (P, M). From rows: a channel field is
+    the tuple of its rows (as `step` accepts them), a one-row field the row itself.
+    """
     out, at = [], 0
     for f, wdt in _widths(n).items():
         out.append(S[at : at + wdt] if f in _CHANNEL_FIELDS else S[at])
         at += wdt
-    return tuple(out)
-
-
-def _group_rows(rows: tuple[torch.Tensor, ...], n: int) -> tuple:
-    """The D rows of S as LoopState's float fields (channel fields as tuples of rows)."""
-    out, at = [], 0
-    for f, wdt in _widths(n).items():
-        out.append(tuple(rows[at : at + wdt]) if f in _CHANNEL_FIELDS else rows[at])
-        at += wdt
-    return tuple(out)
-
-
-def _flat_rows(state: LoopState) -> tuple[torch.Tensor, ...]:
-    """A LoopState with channel fields as tuples of rows (step(stack=False)) -> its D float rows."""
-    out = []
-    for f in FLOAT_FIELDS:
-        v = getattr(state, f)
-        out.extend(v if isinstance(v, tuple) else (v,))
     return tuple(out)
 
 
@@ -156,8 +147,8 @@ def _make_pure(cfg: StepConfig):
         # Rows in, rows out, so the step's backward stays one loop over the paths, each
         # cotangent row written straight into its slice of the packed output.
         def f(rows, gains_):
-            st, _ = step(_join(_group_rows(rows, n), Bm), sig, eps, gains_, cfg, stack=False)
-            return _flat_rows(st)
+            st, _ = step(_join(_unpack_fields(rows, n), Bm), sig, eps, gains_, cfg, stack=False)
+            return _flat_rows(getattr(st, k) for k in FLOAT_FIELDS)
 
         _, pullback = torch.func.vjp(f, S.unbind(0), unpack_gains(G, n))
         cot_rows, cot_gains = pullback(cot.unbind(0))

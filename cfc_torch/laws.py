@@ -146,7 +146,7 @@ def law_rows(
     c, a, gamma, sigma, zeta, zeta_m = gains
     n = len(x)
     w_full = [xd, *w]  # w_1 = x_d (14)
-    xi, K, Ks, alphas, wdots, r_dot, theta_dot = [], [], [], [], [], [], []
+    xi, K, alphas, wdots, r_dot, theta_dot = [], [], [], [], [], []
     barrier_ok = None
     for i in range(n):
         z_i = x[i] - w_full[i]
@@ -173,7 +173,6 @@ def law_rows(
         theta_dot.append(gamma[i] * (xi2 * xi2 * xi2) * S_i * 0.5 * inv_a2 / (Ks_i * Ks_i) - sigma[i] * theta[i])
         xi.append(xi_i)
         K.append(K_i)
-        Ks.append(Ks_i)
         alphas.append(alpha_i)
         wdots.append(wdot_i)
     v = alphas[n - 1] / options.m_hat
