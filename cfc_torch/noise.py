@@ -29,9 +29,13 @@ class NoiseStream:
         self._buf = torch.empty(0, paths, r, dtype=torch.float64)
 
     def take(self, k: int) -> torch.Tensor:
-        while self._buf.shape[0] < k:
-            block = torch.randn(BLOCK, self.paths, self.r, generator=self._gen, dtype=torch.float64)
-            self._buf = torch.cat([self._buf, block], dim=0)
+        short = k - self._buf.shape[0]
+        if short > 0:
+            # The blocks are drawn in order and joined once (joining each onto the buffer in
+            # turn copied O(k^2 / BLOCK) floats: 1.9 GB for 30,000 steps at 256 paths).
+            blocks = [torch.randn(BLOCK, self.paths, self.r, generator=self._gen, dtype=torch.float64)
+                      for _ in range(-(-short // BLOCK))]
+            self._buf = torch.cat([self._buf, *blocks], dim=0)
         out, self._buf = self._buf[:k], self._buf[k:]
         return out.to(dtype=self.dtype, device=self.device)
 
