@@ -56,6 +56,25 @@ def _take_store(steps: int, S: torch.Tensor, Bm: torch.Tensor) -> tuple[torch.Te
             torch.zeros((steps, *Bm.shape), dtype=Bm.dtype, device=Bm.device))
 
 
+ROW_BLOCK = 1000
+
+
+def _row_blocks(tensors, steps: int, reverse: bool = False):
+    """Yield the tuple (tensors[0][k], tensors[1][k], ...) for k = 0..steps-1 (or back).
+
+    The row views are made by one unbind per block of ROW_BLOCK steps (indexing each row in the
+    loop costs ~1 us a row) and only one block's views are alive at a time. With a whole
+    rollout's views alive (4 x 30,000 tensors) the same compiled VJP call measured slower
+    (256 paths, f64: ~155 -> 220-280 us with 30,000 live views of another tensor; Python's GC
+    disabled did not help, the cause is not pinned down). Whole 30 s gradients, 256 paths, f64,
+    alternating with the all-views loop (benchmarks/compare_commits.sh): median 10.73 -> 9.36 s.
+    """
+    starts = range(0, steps, ROW_BLOCK)
+    for k0 in (reversed(starts) if reverse else starts):
+        blocks = [t[k0 : min(steps, k0 + ROW_BLOCK)].unbind(0) for t in tensors]
+        yield from zip(*(reversed(b) for b in blocks)) if reverse else zip(*blocks)
+
+
 def _give_back(store: tuple[torch.Tensor, torch.Tensor]) -> None:
     buf, bbuf = store
     base = (buf._base if buf._base is not None else buf, bbuf._base if bbuf._base is not None else bbuf)
@@ -82,17 +101,17 @@ class _Rollout(torch.autograd.Function):
         with torch.no_grad():
             if segment == 1:
                 store = _take_store(steps, S, Bm)
-            # Rows as tuples of views made in one call each (indexing in the loop costs ~1 us a row).
-            sig_k, eps_k = sig.unbind(0), eps.unbind(0)
-            S_store, B_store = (store[0].unbind(0), store[1].unbind(0)) if store is not None else (None, None)
-            with engine.unguarded({"forward": (S, Bm, sig_k[0], eps_k[0], G)}):
-                for k in range(steps):
-                    if store is not None:
-                        S_store[k].copy_(S)
-                        B_store[k].copy_(Bm)
-                    elif k % segment == 0:
-                        checkpoints.append((S, Bm))
-                    S, Bm = engine.forward(S, Bm, sig_k[k], eps_k[k], G)
+            with engine.unguarded({"forward": (S, Bm, sig[0], eps[0], G)}):
+                if store is not None:
+                    for sig_k, eps_k, S_k, B_k in _row_blocks((sig, eps, *store), steps):
+                        S_k.copy_(S)
+                        B_k.copy_(Bm)
+                        S, Bm = engine.forward(S, Bm, sig_k, eps_k, G)
+                else:
+                    for k, (sig_k, eps_k) in enumerate(_row_blocks((sig, eps), steps)):
+                        if k % segment == 0:
+                            checkpoints.append((S, Bm))
+                        S, Bm = engine.forward(S, Bm, sig_k, eps_k, G)
         ctx.engine, ctx.sig, ctx.eps, ctx.segment = engine, sig, eps, segment
         ctx.checkpoints, ctx.store = checkpoints, store
         ctx.G = G
@@ -108,9 +127,8 @@ class _Rollout(torch.autograd.Function):
             buf, bbuf = ctx.store
             cot = torch.zeros_like(buf[0]) if grad_S is None else grad_S.contiguous()
             acc = torch.zeros_like(G)
-            rows = tuple(t.unbind(0) for t in (buf, bbuf, sig, eps))
-            with torch.no_grad(), engine.unguarded({"vjp": (*(r[0] for r in rows), G, cot, acc)}):
-                for S_k, B_k, sig_k, eps_k in zip(*(reversed(r) for r in rows)):
+            with torch.no_grad(), engine.unguarded({"vjp": (buf[0], bbuf[0], sig[0], eps[0], G, cot, acc)}):
+                for S_k, B_k, sig_k, eps_k in _row_blocks((buf, bbuf, sig, eps), steps, reverse=True):
                     cot, acc = engine.vjp(S_k, B_k, sig_k, eps_k, G, cot, acc)
             _give_back(ctx.store)
             ctx.store = ctx.G = None
