@@ -10,8 +10,9 @@ cfc_torch/_engine.py, get_engine).
     python benchmarks/ab_step.py --paths 256 --b-vjp '{"max_fusion_size": 16}'
     python benchmarks/ab_step.py --paths 4096 --dtype float32 --a-vjp '{}' --b-vjp '{"memory_planning": true}'
 
-The VJP options given replace the engine's (pass --a-vjp '{}' for inductor's defaults plus
-realize_reads_threshold=1, the engine's first VJP option before the later ones).
+Without --a-vjp / --b-vjp a variant's VJP gets the engine's options for the chosen wrapper
+(`cfc_torch._engine.vjp_options`). Options given replace them, on top of
+realize_reads_threshold=1 (pass --a-vjp '{}' for that alone, the engine's first VJP option).
 """
 
 from __future__ import annotations
@@ -24,12 +25,9 @@ import time
 import torch
 
 from cfc_torch import presets
-from cfc_torch._engine import _make_pure, pack_gains, pack_state
+from cfc_torch._engine import _make_pure, pack_gains, pack_state, vjp_options
 from cfc_torch._step import StepConfig
 from cfc_torch.simulate import _initial_state, _signals
-
-ENGINE_VJP = {"realize_reads_threshold": 1, "memory_planning": True, "max_fusion_size": 16}
-
 
 def _options(text: str, field: str) -> dict:
     try:
@@ -49,8 +47,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5, help="alternating rounds per variant")
     ap.add_argument("--a-fwd", default="{}", help="JSON inductor options for variant A's forward")
     ap.add_argument("--b-fwd", default="{}")
-    ap.add_argument("--a-vjp", default=json.dumps(ENGINE_VJP), help="JSON inductor options for A's VJP (default: the engine's)")
-    ap.add_argument("--b-vjp", default=json.dumps(ENGINE_VJP))
+    ap.add_argument("--a-vjp", help="JSON inductor options for A's VJP (default: the engine's)")
+    ap.add_argument("--b-vjp")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--python-wrapper", action="store_true", help="inductor's Python wrapper (the fallback) instead of the C++ one")
     a = ap.parse_args()
@@ -61,7 +59,8 @@ def main() -> None:
     sc = presets.paper_example_1()
     cfg = StepConfig(scenario=sc, dt=sc.dt, barrier_onset=0.8, state_limit=1e6, brownian_bridge=False)
     variants = {}
-    for name, fo, vo in (("A", a.a_fwd, a.a_vjp), ("B", a.b_fwd, a.b_vjp)):
+    engine_vjp = json.dumps(vjp_options(not a.python_wrapper))
+    for name, fo, vo in (("A", a.a_fwd, a.a_vjp or engine_vjp), ("B", a.b_fwd, a.b_vjp or engine_vjp)):
         f, _, v = _make_pure(cfg)
         fopt = {"cpp_wrapper": not a.python_wrapper, **_options(fo, f"--{name.lower()}-fwd")}
         vopt = {"cpp_wrapper": not a.python_wrapper, "realize_reads_threshold": 1, **_options(vo, f"--{name.lower()}-vjp")}

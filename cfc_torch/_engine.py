@@ -172,6 +172,31 @@ def cpp_wrapper_default() -> bool:
     return os.environ.get("CFC_TORCH_CPP_WRAPPER", "1") not in ("0", "false", "no")
 
 
+def vjp_options(cpp_wrapper: bool) -> dict:
+    """Inductor options for the compiled VJP (the forward gets inductor's defaults).
+
+    - realize_reads_threshold=1 (default 4): keep every intermediate read more than once in a
+      buffer instead of recomputing it in each consumer loop. The step's backward reads its
+      forward values many times; recomputation made the VJP ~7x the forward's arithmetic.
+      Measured, 2-core CPU, f64: VJP 342 -> 233 us at 256 paths, 4342 -> 2116 us at 4,096. The
+      forward is a little slower with it (115 -> 123 us), so only the VJP gets it.
+    - max_fusion_size=16 (default 64): smaller loops. The one big loop body spilled its
+      registers (perf: ~65 % of its samples were vector moves to/from the stack).
+    - memory_planning (C++ wrapper only): the ~150 intermediate buffers come from one pool
+      allocated per call instead of one malloc/free each: 187 -> 151 at 256 paths, no change
+      at 4,096 (1,308 -> 1,296). With the Python wrapper it is 2.4x slower (each buffer
+      becomes a Python call), so that fallback gets max_fusion_size alone (291 -> 260).
+
+    The last two were measured in one process against the other variant
+    (`python benchmarks/ab_step.py`; 2-core CPU, 1 thread, f64, VJP median us/step). Both:
+    219 -> 148 at 256 paths, 1,929 -> 1,315 at 4,096; f32 about equal (134 -> 136 at 256,
+    1,161 -> 1,123 at 4,096). Bit-identical results. The forward (one loop already) gains from
+    neither: 795 -> 804 us at 4,096 paths with max_fusion_size, 83 -> 82 at 256 with memory
+    planning.
+    """
+    return {"realize_reads_threshold": 1, "max_fusion_size": 16, **({"memory_planning": True} if cpp_wrapper else {})}
+
+
 def get_engine(cfg: StepConfig, compile: bool, cpp_wrapper: bool | None = None) -> Engine:
     """The engine for this configuration; compiled ones are cached and shared."""
     if not compile or os.environ.get("CFC_TORCH_NO_COMPILE"):
@@ -189,25 +214,7 @@ def get_engine(cfg: StepConfig, compile: bool, cpp_wrapper: bool | None = None) 
         def comp(fn, **options):
             return torch.compile(fn, dynamic=False, fullgraph=True, options={**base, **options})
 
-        # VJP: keep every intermediate read more than once in a buffer instead of recomputing
-        # it in each consumer loop (inductor's realize_reads_threshold, default 4). The step's
-        # backward reads its forward values many times; recomputation made the VJP ~7x the
-        # forward's arithmetic. Measured, 2-core CPU, f64: VJP 342 -> 233 us at 256 paths,
-        # 4342 -> 2116 us at 4,096. The forward is a little slower with it (115 -> 123 us), so
-        # only the VJP gets it.
-        # Two more VJP options, each measured in one process against the other variant
-        # (`python benchmarks/ab_step.py`; 2-core CPU, 1 thread, f64, VJP median us/step):
-        # - max_fusion_size=16 (default 64): smaller loops. The one big loop body spilled its
-        #   registers (perf: ~65 % of its samples were vector moves to/from the stack).
-        # - memory_planning (C++ wrapper only): the ~150 intermediate buffers come from one pool
-        #   allocated per call instead of one malloc/free each: 187 -> 151 at 256 paths, no
-        #   change at 4,096 (1,308 -> 1,296). With the Python wrapper it is 2.4x slower (each
-        #   buffer becomes a Python call), so that fallback gets max_fusion_size alone (291 -> 260).
-        # Both: 219 -> 148 at 256 paths, 1,929 -> 1,315 at 4,096; f32 about equal (134 -> 136 at
-        # 256, 1,161 -> 1,123 at 4,096). Bit-identical results. The forward (one loop already) gains from neither: 795 -> 804 us
-        # at 4,096 paths with max_fusion_size, 83 -> 82 at 256 with memory planning.
-        vjp_options = {"realize_reads_threshold": 1, "max_fusion_size": 16, **({"memory_planning": True} if cpp else {})}
-        eng = Engine(cfg, "compiled", comp(fwd), comp(fwd_rec), comp(vjp, **vjp_options), cpp_wrapper=cpp)
+        eng = Engine(cfg, "compiled", comp(fwd), comp(fwd_rec), comp(vjp, **vjp_options(cpp)), cpp_wrapper=cpp)
         _CACHE[key] = eng
         return eng
 

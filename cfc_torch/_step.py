@@ -180,7 +180,7 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     def pack(rows):
         return torch.stack(rows, 0) if stack else tuple(rows)
 
-    def run_max(old: torch.Tensor, rows, fn):
+    def running(old: torch.Tensor, rows, fn):  # fn: torch.maximum or torch.minimum
         return pack([torch.where(alive, fn(o, r_), o) for o, r_ in zip(_rows(old), rows, strict=True)])
 
     new = dict(
@@ -193,13 +193,14 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
         max_abs_e=torch.where(alive, torch.maximum(state.max_abs_e, e.abs()), state.max_abs_e),
         max_abs_u=torch.where(alive, torch.maximum(state.max_abs_u, u.abs()), state.max_abs_u),
         max_abs_v=torch.where(alive, torch.maximum(state.max_abs_v, v.abs()), state.max_abs_v),
-        peak_x=run_max(state.peak_x, q_x, torch.maximum),
-        peak_xi=run_max(state.peak_xi, q_xi, torch.maximum),
-        min_margin_x=run_max(state.min_margin_x, [kc[i] - ax[i] for i in range(n)], torch.minimum),
-        min_margin_xi=run_max(state.min_margin_xi, [kb[i] - axi[i] for i in range(n)], torch.minimum),
+        peak_x=running(state.peak_x, q_x, torch.maximum),
+        peak_xi=running(state.peak_xi, q_xi, torch.maximum),
+        min_margin_x=running(state.min_margin_x, [kc[i] - ax[i] for i in range(n)], torch.minimum),
+        min_margin_xi=running(state.min_margin_xi, [kb[i] - axi[i] for i in range(n)], torch.minimum),
     )
     B = e.shape
-    rec = Record(x=_whole(state.x), xi=torch.stack(laws.xi, 0), r=_whole(state.r), theta=_whole(state.theta),
+    x_whole = _whole(state.x)
+    rec = Record(x=x_whole, xi=torch.stack(laws.xi, 0), r=_whole(state.r), theta=_whole(state.theta),
                  w=torch.stack([xd.expand(B), *W], 0), v=v, u=u)
 
     failed = state.failed | bad_now
@@ -218,7 +219,7 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     # (n, r, *B). The gradients then stay in rows: a (paths, n) buffer anywhere in the backward
     # (e.g. one view shared by drift and diffusion, whose gradients add up in that layout) made
     # the fused VJP strided, and inductor then gave up vectorising it.
-    xs = _whole(state.x).reshape(n, -1)
+    xs = x_whole.reshape(n, -1)
     f = sc.plant.drift(t, xs.t()).t().reshape(n, *B).unbind(0)
     h = sc.plant.diffusion(t, xs.t()).permute(1, 2, 0).reshape(n, nr, *B)
     dW = eps * (dt**0.5)  # (M, r), shared over P
