@@ -197,6 +197,36 @@ def test_ctrl_c_while_the_tuner_sets_up_is_a_clean_interrupt(tmp_path, monkeypat
     assert (out / "gains.json").is_file()
 
 
+_CAUGHT_IN_EXEC = """
+import sys
+from tuning import cli
+from tuning.optimise import TuningInterrupted
+
+def run_job(*args, **kwargs):  # a Ctrl-C landing in an exec of a string, caught as the tuner does
+    try:
+        exec("raise KeyboardInterrupt")
+    except KeyboardInterrupt:
+        raise TuningInterrupted(0, "ckpt.pt") from None
+
+cli.run_job = run_job
+sys.exit(cli.tune_main(sys.argv[1:]))
+"""
+
+
+def test_interrupt_caught_inside_exec_still_exits_130(tmp_path):
+    """`python -m` of the CLI exits 130 after an interrupt even if it landed inside an exec.
+
+    CPython sets its unhandled-KeyboardInterrupt flag when a KeyboardInterrupt leaves an exec of a
+    string, caught or not, and a `-m` run then dies of SIGINT (returncode -2); `_interrupted` clears it.
+    """
+    (tmp_path / "ctrl_c_in_exec.py").write_text(_CAUGHT_IN_EXEC)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(Path(__file__).parents[1])]))
+    res = subprocess.run([sys.executable, "-m", "ctrl_c_in_exec", *TINY, "--out", str(tmp_path / "run")], env=env,
+                         capture_output=True, text=True, check=False, timeout=300)
+    assert res.returncode == 130, res.stderr
+    assert "interrupted after iteration 0; checkpoint saved to ckpt.pt" in res.stderr
+
+
 @pytest.mark.slow
 def test_real_sigint_and_resume(tmp_path):
     """A real Ctrl-C (SIGINT) to the console script, then --resume, equals an uninterrupted run."""

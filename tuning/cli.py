@@ -188,6 +188,20 @@ def _fail(msg: str) -> int:
     return EXIT_BAD_INPUT
 
 
+def _interrupted() -> int:
+    """EXIT_INTERRUPTED, after making sure CPython exits with it rather than dying of SIGINT.
+
+    A Ctrl-C that lands inside an `exec` of a string (dataclasses and namedtuples build their
+    methods that way, e.g. during a lazy import of torch._dynamo) sets CPython's "unhandled
+    KeyboardInterrupt" flag even when the exception is caught further up, and `python -m
+    tuning.cli` then ends killed by SIGINT (returncode -2) instead of exiting with 130; caught
+    here in 2 of 20 interrupted runs under load. Every `exec` of a string resets that flag on
+    entry, so a trivial one after the interrupt was handled restores the exit code.
+    """
+    exec("pass")  # noqa: S102 - clears the flag, see above
+    return EXIT_INTERRUPTED
+
+
 # ---------------------------------------------------------------------------- cfc-tune
 def _tune_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cfc-tune", description="Autotune the controller gains on a scenario, verify them on held-out "
@@ -344,7 +358,7 @@ def tune_main(argv: list[str] | None = None) -> int:
         print(f"\ninterrupted after iteration {exc.iteration}; checkpoint saved to {exc.checkpoint}.\n"
               f"continue with: {shlex.join(['cfc-tune', *[a for a in argv if a != '--resume'], '--resume'])}",
               file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupted()
     except (RunError, ParamError, ConfigError) as exc:
         return _fail(str(exc))
     payload = res.payload
@@ -432,7 +446,7 @@ def verify_main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         bar.close()
         print("\ninterrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupted()
     except ValueError as exc:
         return _fail(str(exc))
     by_name = dict(zip(cands, reports, strict=True))
