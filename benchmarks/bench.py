@@ -10,7 +10,9 @@ tests check that the fast path equals the plain one, not how fast it is.
 Forward throughput is path-steps per second, paper example 1, paper gains, dt = 1e-3,
 timed after a warm-up call (compilation excluded; compile time is reported apart).
 Baselines: a plain NumPy loop of the same scheme (benchmarks/numpy_loop.py) and the same
-closed loop as a torchsde SDE (torchsde.sdeint, Euler, same dt, pre-drawn noise).
+closed loop as a torchsde SDE (torchsde.sdeint, Euler, same dt), both with pre-drawn noise;
+the compiled rows time simulate drawing its seeded noise inside the clock, plus one f64 row
+("given") with the noise pre-drawn as the baselines have it.
 Gradients: d/d(all gains) of the tuning-style cost mean(∫e²) + 1e-3 mean(∫u²) over 30 s,
 each case in a fresh subprocess so that its peak RSS is its own.
 """
@@ -40,21 +42,26 @@ def _scenario():
     return C, C.presets.paper_example_1()
 
 
-def cfc_forward(M: int, steps: int, dtype, compile: bool, device="cpu") -> dict:
+def cfc_forward(M: int, steps: int, dtype, compile: bool, device="cpu", rng="cpu", given: bool = False) -> dict:
+    """Forward throughput of simulate. given: ε drawn before the clock starts, as the baselines get
+    it; otherwise simulate draws it from a seed inside the timing (rng: where, cfc_torch.noise)."""
     C, sc = _scenario()
-    kw = dict(n_paths=M, seed=0, record_every=None, dtype=dtype, compile=compile, device=device)
+    kw = dict(record_every=None, dtype=dtype, compile=compile, device=device)
+    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
     t0 = time.perf_counter()
     with torch.no_grad():
-        C.simulate(sc, sc.paper_gains, t_final=2e-3 * 5, **kw)  # warm-up / compile
-        if device != "cpu":
-            torch.cuda.synchronize()
+        C.simulate(sc, sc.paper_gains, t_final=2e-3 * 5, n_paths=M, seed=0, rng=rng, **kw)  # warm-up / compile
+        if given:
+            noise = {"noise": C.make_noise(steps, M, seed=0, dtype=dtype, device=device, rng=rng)}
+        else:
+            noise = {"n_paths": M, "seed": 0, "rng": rng}
+        sync()
         t1 = time.perf_counter()
-        res = C.simulate(sc, sc.paper_gains, t_final=steps * 1e-3, **kw)
-        if device != "cpu":
-            torch.cuda.synchronize()
+        res = C.simulate(sc, sc.paper_gains, t_final=steps * 1e-3, **noise, **kw)
+        sync()
     t2 = time.perf_counter()
     return {"path_steps_per_s": M * steps / (t2 - t1), "seconds": t2 - t1, "warmup_s": t1 - t0,
-            "steps": steps, "engine": res.engine}
+            "steps": steps, "engine": res.engine, "noise": "given" if given else f"seeded ({rng})"}
 
 
 def numpy_forward(M: int, steps: int) -> dict:
@@ -154,7 +161,7 @@ def main() -> None:
     ap.add_argument("--skip-baselines", action="store_true")
     ap.add_argument("--only", choices=("forward", "gradient"), help="run one section (merged into an existing --out)")
     ap.add_argument("--grad-case", nargs=5, metavar=("M", "T", "DTYPE", "ENGINE", "SEGMENT"), help=argparse.SUPPRESS)
-    ap.add_argument("--forward-case", nargs=4, metavar=("M", "STEPS", "DTYPE", "THREADS"), help=argparse.SUPPRESS)
+    ap.add_argument("--forward-case", nargs=5, metavar=("M", "STEPS", "DTYPE", "THREADS", "NOISE"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     if a.grad_case:
@@ -165,9 +172,9 @@ def main() -> None:
         print(json.dumps(r))
         return
     if a.forward_case:
-        M, steps, dt_name, _ = a.forward_case
+        M, steps, dt_name, _, noise = a.forward_case
         dtype = {"float64": torch.float64, "float32": torch.float32}[dt_name]
-        print(json.dumps(cfc_forward(int(M), int(steps), dtype, True)))
+        print(json.dumps(cfc_forward(int(M), int(steps), dtype, True, given=noise == "given")))
         return
 
     quick = a.quick
@@ -187,9 +194,10 @@ def main() -> None:
     if a.only == "gradient":
         sizes = []
     for M in sizes:
-        steps = {256: 3000, 4096: 1000, 65536: 200}[M] // (3 if quick else 1)
+        steps = {256: 3000, 4096: 3000, 65536: 1000}[M] // (3 if quick else 1)  # whole noise blocks (BLOCK)
         row = {"paths": M, "steps": steps}
         row["cfc_compiled_f64"] = cfc_forward(M, steps, torch.float64, True)
+        row["cfc_compiled_f64_given"] = cfc_forward(M, steps, torch.float64, True, given=True)
         row["cfc_compiled_f32"] = cfc_forward(M, steps, torch.float32, True)
         row["cfc_eager_f64"] = cfc_forward(M, max(50, steps // 10), torch.float64, False)
         if not a.skip_baselines:
@@ -201,11 +209,12 @@ def main() -> None:
                        if row["paths"] == 4096), None)
     for dtn in ("float64", "float32") if a.only != "gradient" else ():
         for th in (1, 2):
-            r = _sub(["--forward-case", "4096", str(600 if quick else 1500), dtn, str(th)], th)
-            report["threads"].append({"threads": th, "dtype": dtn, **r})
-            v = r.get("path_steps_per_s", float("nan"))
-            vs = f" ({v / numpy_4096:.1f}x the NumPy loop)" if numpy_4096 else ""
-            print(f"threads={th}: compiled {dtn} 4096 paths: {v / 1e6:.3f} M path-steps/s{vs}")
+            for noise in ("seeded", "given"):
+                r = _sub(["--forward-case", "4096", str(1000 if quick else 3000), dtn, str(th), noise], th)
+                report["threads"].append({"threads": th, "dtype": dtn, **r})
+                v = r.get("path_steps_per_s", float("nan"))
+                vs = f" ({v / numpy_4096:.1f}x the NumPy loop)" if numpy_4096 else ""
+                print(f"threads={th}: compiled {dtn} 4096 paths, noise {noise}: {v / 1e6:.3f} M path-steps/s{vs}")
     T = 10.0 if quick else 30.0
     # (paths, dtype, engine, segment, C++ wrapper). "auto": every state kept when they fit in
     # cfc_torch._adjoint.STORE_ALL_BYTES, else segments of 100 (the default); 100: always
@@ -229,11 +238,15 @@ def main() -> None:
         _print_grad(r)
     if a.gpu and torch.cuda.is_available():
         report["machine"]["gpu"] = torch.cuda.get_device_name(0)
-        for M in (10_000, 100_000, 1_000_000):
-            for dtype in (torch.float32, torch.float64):
-                r = cfc_forward(M, 1000, dtype, True, device="cuda")
-                report["gpu"].append({"paths": M, "dtype": str(dtype), **r})
-                print(f"GPU {M} paths {dtype}: {r['path_steps_per_s'] / 1e9:.3f} G path-steps/s")
+        # Noise drawn on the GPU (rng="device"); one row with the CPU stream shows its cap.
+        gpu_cases = [(10_000, torch.float32, "cpu")] + [(M, dtype, "device") for M in (10_000, 100_000, 1_000_000)
+                                                         for dtype in (torch.float32, torch.float64)]
+        for M, dtype, rng in gpu_cases:
+            torch.cuda.reset_peak_memory_stats()
+            r = cfc_forward(M, 1000, dtype, True, device="cuda", rng=rng)
+            r["peak_gpu_mem_gib"] = torch.cuda.max_memory_allocated() / 2**30
+            report["gpu"].append({"paths": M, "dtype": str(dtype), **r})
+            print(f"GPU {M} paths {dtype}, noise drawn on {rng}: {r['path_steps_per_s'] / 1e9:.3f} G path-steps/s")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")
     tmp.write_text(json.dumps(report, indent=2))
@@ -244,7 +257,8 @@ def main() -> None:
 def _print_forward(row: dict) -> None:
     base = row["cfc_compiled_f64"]["path_steps_per_s"]
     parts = [f"paths={row['paths']:>6}"]
-    for k in ("cfc_compiled_f64", "cfc_compiled_f32", "cfc_eager_f64", "numpy_f64", "torchsde_f64"):
+    for k in ("cfc_compiled_f64", "cfc_compiled_f64_given", "cfc_compiled_f32", "cfc_eager_f64", "numpy_f64",
+              "torchsde_f64"):
         if k in row and "path_steps_per_s" in row[k]:
             v = row[k]["path_steps_per_s"]
             if k == "cfc_compiled_f64":

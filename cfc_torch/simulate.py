@@ -80,6 +80,7 @@ def simulate(
     noise: torch.Tensor | None = None,
     n_paths: int | None = None,
     seed: int | None = None,
+    rng: str = "cpu",
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
     record_every: int | None = 1,
@@ -99,6 +100,9 @@ def simulate(
         noise: ε of shape (steps, paths, r), standard normal; ΔW_k = sqrt(dt) ε_k. Its dtype and
             device set the simulation's unless ``dtype``/``device`` are given.
         n_paths, seed: without ``noise``, draw ε reproducibly (cfc_torch.noise.make_noise).
+        rng: where seeded ε is drawn: "cpu" (default: float64 on the CPU, the same values on
+            every device) or "device" (on ``device``: for GPUs, where the CPU stream would cap
+            the speed; other values than the CPU's, fixed by the seed). See cfc_torch.noise.
         dtype: torch.float64 (checks) or torch.float32 (speed). Default float64.
         record_every: record every m-th row of the trajectory (plus the last); None records
             none and keeps only per-path summaries (for large Monte Carlo runs).
@@ -144,6 +148,8 @@ def simulate(
 
     # Noise: given, or drawn from a seed (explicit randomness, nothing seeded globally).
     if noise is not None:
+        if rng != "cpu":
+            raise NoiseError(f"rng = {rng!r} applies to seeded noise, but noise=... was given; drop rng or noise")
         if not isinstance(noise, torch.Tensor) or noise.dim() != 3:
             shape = tuple(noise.shape) if isinstance(noise, torch.Tensor) else type(noise).__name__
             raise NoiseError(f"noise has shape {shape}; expected (steps, paths, r) = ({steps}, paths, {sc.plant.r})")
@@ -178,7 +184,7 @@ def simulate(
         dtype = torch.float64 if dtype is None else dtype
         device = torch.device("cpu") if device is None else torch.device(device)
         M = n_paths
-        stream = NoiseStream(M, sc.plant.r, seed, dtype=dtype, device=device)
+        stream = NoiseStream(M, sc.plant.r, seed, dtype=dtype, device=device, rng=rng, steps=steps, prefetch=True)
     if dtype not in (torch.float32, torch.float64):
         raise ScenarioError(f"dtype = {dtype}; use torch.float64 or torch.float32")
     if dtype != torch.float64 or device.type != "cpu":

@@ -36,3 +36,75 @@ def test_float32_is_the_cast_of_float64():
 def test_bad_seed_is_named(seed):
     with pytest.raises(NoiseError, match="seed"):
         NoiseStream(2, 1, seed, dtype=torch.float64, device="cpu")
+
+
+def test_device_rng_on_the_cpu_is_the_cpu_stream():
+    # rng="device" draws with a generator on the simulation's device; on the CPU that is the CPU stream.
+    assert torch.equal(make_noise(1500, 3, seed=6, rng="device"), make_noise(1500, 3, seed=6))
+
+
+@pytest.mark.parametrize("rng", ["gpu", "", None])
+def test_bad_rng_is_named(rng):
+    with pytest.raises(NoiseError, match="rng = .*'cpu'.*'device'"):
+        NoiseStream(2, 1, 0, dtype=torch.float64, device="cpu", rng=rng)
+
+
+def test_simulate_names_rng_and_given_noise_together():
+    import cfc_torch as C
+
+    sc = C.presets.paper_example_1()
+    with pytest.raises(NoiseError, match="rng = 'device' applies to seeded noise"):
+        C.simulate(sc, sc.paper_gains, t_final=0.002, noise=make_noise(2, 2, seed=0), rng="device")
+    with pytest.raises(NoiseError, match="rng = 'gpu'"):
+        C.simulate(sc, sc.paper_gains, t_final=0.002, n_paths=2, seed=0, rng="gpu")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_device_rng_on_a_gpu_is_seeded_there():
+    import cfc_torch as C
+
+    a = make_noise(1200, 64, seed=2, device="cuda", rng="device")
+    assert a.device.type == "cuda" and a.dtype == torch.float64
+    assert torch.equal(a, make_noise(1200, 64, seed=2, device="cuda", rng="device"))
+    assert not torch.equal(a.cpu(), make_noise(1200, 64, seed=2))  # another generator: other values
+    assert torch.equal(make_noise(1200, 64, seed=2, device="cuda", rng="device", dtype=torch.float32), a.float())
+    sc = C.presets.paper_example_1()
+    with torch.no_grad():
+        res = C.simulate(sc, sc.paper_gains, t_final=0.05, n_paths=64, seed=2, device="cuda", rng="device",
+                         record_every=None)
+        ref = C.simulate(sc, sc.paper_gains, t_final=0.05, noise=a[:50].cpu(), record_every=None)
+    torch.testing.assert_close(res.int_e2.cpu(), ref.int_e2, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("pieces", [(1, BLOCK - 1, BLOCK + 1, 5), (3 * BLOCK,), (2500, 1, 499)])
+def test_prefetch_hands_out_the_same_blocks(pieces):
+    steps = sum(pieces)
+    stream = NoiseStream(4, 2, seed=8, dtype=torch.float64, device="cpu", steps=steps, prefetch=True)
+    got = torch.cat([stream.take(k) for k in pieces])
+    assert torch.equal(got, _reference(steps, 4, 2, seed=8))
+    assert stream._pool is None, "the prefetch thread should stop once the last block is drawn"
+    assert stream._issued == -(-steps // BLOCK), "no block beyond the stream's steps should be drawn"
+    with pytest.raises(NoiseError, match=f"made for {steps} steps"):
+        stream.take(BLOCK)
+
+
+def test_prefetch_closed_midway_keeps_the_sequence():
+    stream = NoiseStream(3, 1, seed=5, dtype=torch.float64, device="cpu", prefetch=True)
+    first = stream.take(BLOCK)
+    stream.close()  # the block being prefetched is kept, the rest drawn in the caller's thread
+    rest = stream.take(2 * BLOCK + 3)
+    assert torch.equal(torch.cat([first, rest]), _reference(3 * BLOCK + 3, 3, 1, seed=5))
+
+
+def test_simulate_seeded_over_several_blocks_uses_the_stream():
+    # simulate draws its seeded noise block by block, the next one in a background thread.
+    import cfc_torch as C
+
+    sc = C.presets.paper_example_1()
+    steps = 2 * BLOCK + 500
+    with torch.no_grad():
+        seeded = C.simulate(sc, sc.paper_gains, t_final=steps * 1e-3, n_paths=3, seed=21, record_every=None)
+        given = C.simulate(sc, sc.paper_gains, t_final=steps * 1e-3, noise=_reference(steps, 3, 1, seed=21),
+                           record_every=None)
+    for name in ("int_e2", "peak_x", "int_u2"):
+        assert torch.equal(getattr(seeded, name), getattr(given, name)), name
