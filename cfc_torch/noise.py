@@ -5,7 +5,7 @@ from one `torch.Generator`, then cast and moved. Same seed, same paths, on any d
 in either dtype (up to the cast), however the simulation chunks its loop.
 
 `rng="device"` draws the same way with a generator on the simulation's device instead. On a
-GPU that is the only way to feed large path counts: the CPU draws ~46 million float64
+GPU that is the only way to feed large path counts: the CPU draws ~50 million float64
 normals a second here (`torch.randn` with a generator, one core), so at 10^6 paths the
 CPU stream alone would cap a GPU forward near 5·10^7 path-steps a second, and each block of
 1,000 steps would be 8 GB to copy. The device's values differ from the CPU stream's (another
@@ -14,7 +14,8 @@ generator), but are again fixed by the seed on that kind of device. On the CPU b
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
@@ -32,12 +33,15 @@ class NoiseStream:
     rng: "cpu" (float64 blocks from a CPU generator: the same ε on every device) or "device"
     (the same construction with a generator on `device`).
     steps: the most steps that will be taken (None: no limit); with it the stream never draws
-    a block it will not hand out, and taking more is an error.
-    prefetch: draw the next block in a background thread while the caller works on this one
-    (CPU generator only). The blocks are the same (one worker draws them in order from the one
-    generator); the draw, ~46 million normals a second on one core here and not parallel,
-    then overlaps the simulation instead of stalling it: 4,096 paths, f64, one thread, the
-    compiled forward ran 3.8 M path-steps/s drawing its noise against 4.6 with the noise given.
+    a block past the end, and taking more is an error.
+    prefetch: from the first `take` on, draw the next block in a background thread while the
+    caller works on this one (CPU generator only; one block more in memory). The blocks are
+    the same: every draw, in either thread, holds one lock and appends the generator's next
+    block under its index. The draw (~50 million normals a second on one core here, not
+    parallel) then overlaps the simulation instead of stalling it, where a core is free: 4,096
+    paths, f64, one intra-op thread, 6,000 steps, median 4.43 -> 4.63 M path-steps/s (noise
+    given: 4.54; README "Noise"). Where the interpreter is shutting down (no new threads), the
+    caller draws.
     """
 
     def __init__(self, paths: int, r: int, seed: int, *, dtype: torch.dtype, device: torch.device | str,
@@ -49,58 +53,72 @@ class NoiseStream:
         if rng not in RNG_PLACES:
             raise NoiseError(f"rng = {rng!r}; use 'cpu' (the same noise on every device, the default) or 'device' "
                              "(drawn on the simulation's device: fast on a GPU, other values than the CPU's)")
+        if steps is not None and (not isinstance(steps, int) or steps < 0):
+            raise NoiseError(f"steps = {steps!r}; give the number of steps to be taken (an int >= 0) or None")
         self.paths, self.r, self.dtype, self.device = paths, r, dtype, device
-        self._where = torch.device("cpu") if rng == "cpu" else torch.device(device)
-        self._gen = torch.Generator(device=self._where).manual_seed(seed)
-        self._buf = torch.empty(0, paths, r, dtype=torch.float64, device=self._where)
-        self._steps = steps
+        where = torch.device(device)
+        if rng == "cpu":
+            where = torch.device("cpu")
+        elif where.type == "cuda" and where.index is None:
+            where = torch.device("cuda", torch.cuda.current_device())  # pin the GPU the generator lives on
+        self._where = where
+        self._gen = torch.Generator(device=where).manual_seed(seed)
+        self._buf = torch.empty(0, paths, r, dtype=torch.float64, device=where)
+        self._steps, self._taken = steps, 0
         self._max_blocks = None if steps is None else -(-steps // BLOCK)
-        self._issued = 0  # blocks drawn or being drawn
+        self._lock = threading.Lock()  # held by whoever draws: the generator's blocks go out in order
+        self._drawn = 0  # blocks drawn from the generator so far
+        self._ready: dict[int, torch.Tensor] = {}  # drawn blocks not yet handed out, by index
+        self._handed = 0  # blocks handed out
+        self._prefetch = prefetch and where.type == "cpu"
         self._pool: ThreadPoolExecutor | None = None
-        self._pending: Future | None = None
-        if prefetch and self._where.type == "cpu" and self._may_draw():
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfc-noise")
-            self._issue()
 
-    def _draw(self) -> torch.Tensor:
-        return torch.randn(BLOCK, self.paths, self.r, generator=self._gen, dtype=torch.float64, device=self._where)
-
-    def _may_draw(self) -> bool:
-        return self._max_blocks is None or self._issued < self._max_blocks
-
-    def _issue(self) -> None:
-        self._issued += 1
-        self._pending = self._pool.submit(self._draw)
+    def _fill(self, upto: int) -> None:
+        """Draw the generator's blocks up to index `upto` (in whichever thread calls it)."""
+        with self._lock:
+            while self._drawn <= upto:
+                block = torch.randn(BLOCK, self.paths, self.r, generator=self._gen, dtype=torch.float64,
+                                    device=self._where)
+                self._ready[self._drawn] = block
+                self._drawn += 1
 
     def _next_block(self) -> torch.Tensor:
-        if self._pending is not None:
-            block, self._pending = self._pending.result(), None
-        else:
-            if not self._may_draw():
-                raise NoiseError(f"this noise stream was made for {self._steps} steps; more were taken")
-            self._issued += 1
-            block = self._draw()
-        if self._pool is not None:
-            if self._may_draw():
-                self._issue()  # the next block is drawn while the caller uses this one
-            else:
-                self.close()
+        i = self._handed
+        self._fill(i)  # returns at once if the background thread has drawn it
+        block = self._ready.pop(i)
+        self._handed += 1
+        ahead = i + 1
+        if self._prefetch and (self._max_blocks is None or ahead < self._max_blocks):
+            try:
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfc-noise")
+                self._pool.submit(self._fill, ahead)  # the next block, drawn while the caller works
+            except RuntimeError:  # interpreter shutting down: no new threads; draw in the caller
+                self._prefetch = False
+        elif self._pool is not None:
+            self.close()
         return block
 
     def take(self, k: int) -> torch.Tensor:
+        if self._steps is not None and self._taken + k > self._steps:
+            raise NoiseError(f"take({k}) after {self._taken} steps: this noise stream was made for steps = "
+                             f"{self._steps}; make it with more steps (or steps=None)")
+        self._taken += k
         short = k - self._buf.shape[0]
         if short > 0:
             # The blocks are drawn in order and joined once (joining each onto the buffer in
             # turn copied O(k^2 / BLOCK) floats: 1.9 GB for 30,000 steps at 256 paths).
-            blocks = [self._next_block() for _ in range(-(-short // BLOCK))]
-            self._buf = torch.cat([self._buf, *blocks], dim=0)
+            parts = [self._buf] if self._buf.shape[0] else []
+            parts += [self._next_block() for _ in range(-(-short // BLOCK))]
+            self._buf = parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
         out, self._buf = self._buf[:k], self._buf[k:]
         return out.to(dtype=self.dtype, device=self.device)
 
     def close(self) -> None:
-        """Stop the prefetch thread; a block it is drawing is finished and still handed out next."""
+        """Stop the background thread; a block it is drawing is kept and handed out in turn."""
+        self._prefetch = False
         if self._pool is not None:
-            self._pool.shutdown(wait=True)
+            self._pool.shutdown(wait=False)
             self._pool = None
 
     def __del__(self) -> None:

@@ -230,7 +230,9 @@ def test_interrupt_caught_inside_exec_still_exits_130(tmp_path):
 @pytest.mark.slow
 def test_real_sigint_and_resume(tmp_path):
     """A real Ctrl-C (SIGINT) to the console script, then --resume, equals an uninterrupted run."""
-    args = [sys.executable, "-m", "tuning.cli", *TINY, "--iterations", "4", "--no-progress"]
+    # Eight iterations and the signal 0.2 s after the first checkpoint: the run cannot finish
+    # first (with four iterations and 1 s it often had, and the test then checked no interrupt).
+    args = [sys.executable, "-m", "tuning.cli", *TINY, "--iterations", "8", "--no-progress"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     ref = subprocess.run([*args, "--out", str(tmp_path / "ref")], env=env, capture_output=True, text=True, check=False)
     assert ref.returncode == 3, ref.stderr
@@ -240,10 +242,11 @@ def test_real_sigint_and_resume(tmp_path):
     deadline = time.time() + 300
     while not (out / "checkpoint.pt").exists() and time.time() < deadline:
         time.sleep(0.2)
-    time.sleep(1.0)
+    time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)
-    assert proc.returncode in (130, 3), err  # 3 if it finished before the signal landed
+    assert proc.returncode == 130, err
+    assert "checkpoint saved to" in err
     res = subprocess.run([*args, "--out", str(out), "--resume"], env=env, capture_output=True, text=True, check=False)
     assert res.returncode == 3, res.stderr
     a = json.loads((tmp_path / "ref" / "gains.json").read_text())

@@ -82,10 +82,45 @@ def test_prefetch_hands_out_the_same_blocks(pieces):
     stream = NoiseStream(4, 2, seed=8, dtype=torch.float64, device="cpu", steps=steps, prefetch=True)
     got = torch.cat([stream.take(k) for k in pieces])
     assert torch.equal(got, _reference(steps, 4, 2, seed=8))
-    assert stream._pool is None, "the prefetch thread should stop once the last block is drawn"
-    assert stream._issued == -(-steps // BLOCK), "no block beyond the stream's steps should be drawn"
-    with pytest.raises(NoiseError, match=f"made for {steps} steps"):
-        stream.take(BLOCK)
+    assert stream._pool is None, "the prefetch thread should stop once the last block is handed out"
+    assert stream._drawn == -(-steps // BLOCK), "no block beyond the stream's steps should be drawn"
+    with pytest.raises(NoiseError, match=f"take\\(1\\) after {steps} steps: .* steps = {steps}"):
+        stream.take(1)
+
+
+def test_the_steps_limit_counts_steps_not_blocks():
+    stream = NoiseStream(2, 1, seed=1, dtype=torch.float64, device="cpu", steps=2500)
+    stream.take(2400)
+    stream.take(100)
+    with pytest.raises(NoiseError, match="made for steps = 2500"):
+        stream.take(1)
+    with pytest.raises(NoiseError, match="steps = -1"):
+        NoiseStream(2, 1, seed=1, dtype=torch.float64, device="cpu", steps=-1)
+
+
+def test_prefetch_starts_at_the_first_take_only():
+    stream = NoiseStream(2, 1, seed=1, dtype=torch.float64, device="cpu", steps=5000, prefetch=True)
+    assert stream._pool is None and stream._drawn == 0, "nothing is drawn before the caller asks"
+    stream.take(10)
+    assert stream._pool is not None
+
+
+def test_prefetch_during_interpreter_shutdown_draws_in_the_caller(tmp_path):
+    # At exit no new threads may start (ThreadPoolExecutor refuses); a seeded stream must still work.
+    import subprocess
+    import sys
+
+    code = (
+        "import atexit, torch\n"
+        "from cfc_torch.noise import NoiseStream, make_noise\n"
+        "def late():\n"
+        "    s = NoiseStream(3, 1, seed=4, dtype=torch.float64, device='cpu', steps=2500, prefetch=True)\n"
+        "    got = torch.cat([s.take(1000), s.take(1500)])\n"
+        "    print('same' if torch.equal(got, make_noise(2500, 3, seed=4)) else 'differs')\n"
+        "atexit.register(late)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert res.returncode == 0 and res.stdout.strip() == "same", res.stderr
 
 
 def test_prefetch_closed_midway_keeps_the_sequence():
