@@ -196,7 +196,9 @@ def _interrupted() -> int:
     KeyboardInterrupt" flag even when the exception is caught further up, and `python -m
     tuning.cli` then ends killed by SIGINT (returncode -2) instead of exiting with 130; caught
     here in 2 of 20 interrupted runs under load. Every `exec` of a string resets that flag on
-    entry, so a trivial one after the interrupt was handled restores the exit code.
+    entry, so a trivial one after the interrupt was handled restores the exit code. (The
+    installed `cfc-tune`/`cfc-verify` scripts run as files, where the flag is not consulted;
+    there this is a no-op.)
     """
     exec("pass")  # noqa: S102 - clears the flag, see above
     return EXIT_INTERRUPTED
