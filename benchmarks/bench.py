@@ -3,6 +3,7 @@
     python benchmarks/bench.py                 # full CPU run (~15-25 min on 2 cores)
     python benchmarks/bench.py --quick         # smaller sizes, a few minutes
     python benchmarks/bench.py --gpu           # add CUDA figures up to 1e6 paths (if a GPU exists)
+    python benchmarks/bench.py --only gpu      # the CUDA figures alone (a few minutes on a GPU host)
 
 Prints one table and writes benchmarks/results/<host>.json. Figures, never assertions:
 tests check that the fast path equals the plain one, not how fast it is.
@@ -159,7 +160,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="intra-op threads (1 is fastest here)")
     ap.add_argument("--out", type=Path, default=None, help="JSON path (default benchmarks/results/<host>.json)")
     ap.add_argument("--skip-baselines", action="store_true")
-    ap.add_argument("--only", choices=("forward", "gradient"), help="run one section (merged into an existing --out)")
+    ap.add_argument("--only", choices=("forward", "gradient", "gpu"),
+                    help="run one section (merged into an existing --out); gpu: the CUDA rows alone")
     ap.add_argument("--grad-case", nargs=5, metavar=("M", "T", "DTYPE", "ENGINE", "SEGMENT"), help=argparse.SUPPRESS)
     ap.add_argument("--forward-case", nargs=5, metavar=("M", "STEPS", "DTYPE", "THREADS", "NOISE"), help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -188,10 +190,11 @@ def main() -> None:
     if a.only and out.exists():
         old = json.loads(out.read_text())
         for key in ("forward", "threads", "gradient", "gpu"):
-            if key in old and key not in (("forward", "threads") if a.only == "forward" else ("gradient",)):
+            if key in old and key not in {"forward": ("forward", "threads"), "gradient": ("gradient",),
+                                          "gpu": ("gpu",)}[a.only]:
                 report[key] = old[key]
     sizes = [256, 4096] if quick else [256, 4096, 65536]
-    if a.only == "gradient":
+    if a.only in ("gradient", "gpu"):
         sizes = []
     for M in sizes:
         steps = {256: 3000, 4096: 3000, 65536: 1000}[M] // (3 if quick else 1)  # whole noise blocks (BLOCK)
@@ -207,7 +210,7 @@ def main() -> None:
         _print_forward(row)
     numpy_4096 = next((row.get("numpy_f64", {}).get("path_steps_per_s") for row in report["forward"]
                        if row["paths"] == 4096), None)
-    for dtn in ("float64", "float32") if a.only != "gradient" else ():
+    for dtn in ("float64", "float32") if a.only in (None, "forward") else ():
         for th in (1, 2):
             for noise in ("seeded", "given"):
                 r = _sub(["--forward-case", "4096", str(1000 if quick else 3000), dtn, str(th), noise], th)
@@ -224,7 +227,7 @@ def main() -> None:
              (1024, "float64", "compiled", "auto", True), (1024, "float32", "compiled", "auto", True)]
     if quick:
         cases = cases[:2]
-    if a.only == "forward":
+    if a.only in ("forward", "gpu"):
         cases = []
     for M, dtn, eng, seg, cpp in cases:
         r = _sub(["--grad-case", str(M), str(T), dtn, eng, seg], a.threads,
@@ -232,15 +235,19 @@ def main() -> None:
         report["gradient"].append(r)
         _print_grad(r)
     # Eager autograd baseline over a short horizon (its 30 s cost is ~steps x this per-step time).
-    if a.only != "forward":
+    if a.only in (None, "gradient"):
         r = _sub(["--grad-case", "256", "1.0", "float64", "eager", "none"], a.threads)
         report["gradient"].append(r)
         _print_grad(r)
-    if a.gpu and torch.cuda.is_available():
+    if (a.gpu or a.only == "gpu") and not torch.cuda.is_available():
+        print("no CUDA device: GPU rows skipped", file=sys.stderr)
+    if (a.gpu or a.only == "gpu") and torch.cuda.is_available():
         report["machine"]["gpu"] = torch.cuda.get_device_name(0)
-        # Noise drawn on the GPU (rng="device"); one row with the CPU stream shows its cap.
-        gpu_cases = [(10_000, torch.float32, "cpu")] + [(M, dtype, "device") for M in (10_000, 100_000, 1_000_000)
-                                                         for dtype in (torch.float32, torch.float64)]
+        # Noise drawn on the GPU (rng="device"); one row with the CPU stream shows its cap. Four
+        # compiled shapes (the step is compiled per paths and dtype, not per noise source).
+        gpu_cases = [(10_000, torch.float32, "cpu"), (10_000, torch.float32, "device"),
+                     (100_000, torch.float32, "device"), (1_000_000, torch.float32, "device"),
+                     (1_000_000, torch.float64, "device")]
         for M, dtype, rng in gpu_cases:
             torch.cuda.reset_peak_memory_stats()
             r = cfc_forward(M, 1000, dtype, True, device="cuda", rng=rng)
