@@ -163,7 +163,8 @@ def main() -> None:
     ap.add_argument("--only", choices=("forward", "gradient", "gpu"),
                     help="run one section (merged into an existing --out); gpu: the CUDA rows alone")
     ap.add_argument("--grad-case", nargs=5, metavar=("M", "T", "DTYPE", "ENGINE", "SEGMENT"), help=argparse.SUPPRESS)
-    ap.add_argument("--forward-case", nargs=5, metavar=("M", "STEPS", "DTYPE", "THREADS", "NOISE"), help=argparse.SUPPRESS)
+    ap.add_argument("--forward-case", nargs=5, metavar=("M", "STEPS", "DTYPE", "THREADS", "NOISE"),
+                    help=argparse.SUPPRESS)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     if a.grad_case:

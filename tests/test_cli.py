@@ -213,6 +213,22 @@ sys.exit(cli.tune_main(sys.argv[1:]))
 """
 
 
+def test_ctrl_c_outside_the_tuner_handlers_is_reported_not_raised(tmp_path, monkeypatch, capsys):
+    def run_job(*args, **kwargs):
+        raise KeyboardInterrupt  # e.g. before the tuner's own handlers are in place
+
+    monkeypatch.setattr(cli, "run_job", run_job)
+    out = tmp_path / "run"
+    assert cli.tune_main([*TINY, "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted; nothing saved yet" in err and "--resume" not in err.split("continue with:")[1]
+    out.mkdir()
+    (out / "checkpoint.pt").write_bytes(b"")
+    assert cli.tune_main([*TINY, "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert f"checkpoint at {out / 'checkpoint.pt'}" in err and err.rstrip().endswith("--resume")
+
+
 def test_interrupt_caught_inside_exec_still_exits_130(tmp_path):
     """`python -m` of the CLI exits 130 after an interrupt even if it landed inside an exec.
 

@@ -361,6 +361,13 @@ def tune_main(argv: list[str] | None = None) -> int:
               f"continue with: {shlex.join(['cfc-tune', *[a for a in argv if a != '--resume'], '--resume'])}",
               file=sys.stderr)
         return _interrupted()
+    except KeyboardInterrupt:  # landed outside the tuner's own handlers (e.g. before it started)
+        bar.close()
+        ckpt = Path(job.out) / "checkpoint.pt"
+        again = shlex.join(["cfc-tune", *[a for a in argv if a != "--resume"], *(["--resume"] if ckpt.exists() else [])])
+        print(f"\ninterrupted; {'checkpoint at ' + str(ckpt) if ckpt.exists() else 'nothing saved yet'}.\n"
+              f"continue with: {again}", file=sys.stderr)
+        return _interrupted()
     except (RunError, ParamError, ConfigError) as exc:
         return _fail(str(exc))
     payload = res.payload
