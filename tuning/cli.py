@@ -364,7 +364,8 @@ def tune_main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # landed outside the tuner's own handlers (e.g. before it started)
         bar.close()
         ckpt = Path(job.out) / "checkpoint.pt"
-        again = shlex.join(["cfc-tune", *[a for a in argv if a != "--resume"], *(["--resume"] if ckpt.exists() else [])])
+        resume = ["--resume"] if ckpt.exists() else []
+        again = shlex.join(["cfc-tune", *[a for a in argv if a != "--resume"], *resume])
         print(f"\ninterrupted; {'checkpoint at ' + str(ckpt) if ckpt.exists() else 'nothing saved yet'}.\n"
               f"continue with: {again}", file=sys.stderr)
         return _interrupted()
