@@ -40,21 +40,21 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     sc = C.presets.paper_example_1()
     M, steps = a.paths, a.steps
-    kw = dict(record_every=None, dtype=torch.float64, compile=True, t_final=steps * 1e-3)
+    kw = {"record_every": None, "dtype": torch.float64, "compile": True, "t_final": steps * 1e-3}
     res: dict[str, list[float]] = {"prefetch": [], "no prefetch": [], "noise given": []}
     with torch.no_grad():
         C.simulate(sc, sc.paper_gains, **{**kw, "t_final": 0.01}, n_paths=M, seed=0)  # compile
         eps = C.make_noise(steps, M, seed=0)
         try:
             for _ in range(a.repeats):
-                for name in res:
+                for name, times in res.items():
                     SIM.NoiseStream = _NoPrefetch if name == "no prefetch" else NoiseStream
                     t = time.perf_counter()
                     if name == "noise given":
                         C.simulate(sc, sc.paper_gains, noise=eps, **kw)
                     else:
                         C.simulate(sc, sc.paper_gains, n_paths=M, seed=0, **kw)
-                    res[name].append(M * steps / (time.perf_counter() - t) / 1e6)
+                    times.append(M * steps / (time.perf_counter() - t) / 1e6)
         finally:
             SIM.NoiseStream = NoiseStream
     print(f"{M} paths, {steps} steps, f64, {a.threads} thread(s), M path-steps/s (best / median of {a.repeats}):")
