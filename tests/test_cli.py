@@ -197,22 +197,6 @@ def test_ctrl_c_while_the_tuner_sets_up_is_a_clean_interrupt(tmp_path, monkeypat
     assert (out / "gains.json").is_file()
 
 
-_CAUGHT_IN_EXEC = """
-import sys
-from tuning import cli
-from tuning.optimise import TuningInterrupted
-
-def run_job(*args, **kwargs):  # a Ctrl-C landing in an exec of a string, caught as the tuner does
-    try:
-        exec("raise KeyboardInterrupt")
-    except KeyboardInterrupt:
-        raise TuningInterrupted(0, "ckpt.pt") from None
-
-cli.run_job = run_job
-sys.exit(cli.tune_main(sys.argv[1:]))
-"""
-
-
 def test_ctrl_c_outside_the_tuner_handlers_is_reported_not_raised(tmp_path, monkeypatch, capsys):
     def run_job(*args, **kwargs):
         raise KeyboardInterrupt  # e.g. before the tuner's own handlers are in place
@@ -227,6 +211,22 @@ def test_ctrl_c_outside_the_tuner_handlers_is_reported_not_raised(tmp_path, monk
     assert cli.tune_main([*TINY, "--out", str(out)]) == 130
     err = capsys.readouterr().err
     assert f"checkpoint at {out / 'checkpoint.pt'}" in err and err.rstrip().endswith("--resume")
+
+
+_CAUGHT_IN_EXEC = """
+import sys
+from tuning import cli
+from tuning.optimise import TuningInterrupted
+
+def run_job(*args, **kwargs):  # a Ctrl-C landing in an exec of a string, caught as the tuner does
+    try:
+        exec("raise KeyboardInterrupt")
+    except KeyboardInterrupt:
+        raise TuningInterrupted(0, "ckpt.pt") from None
+
+cli.run_job = run_job
+sys.exit(cli.tune_main(sys.argv[1:]))
+"""
 
 
 def test_interrupt_caught_inside_exec_still_exits_130(tmp_path):

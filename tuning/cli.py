@@ -188,6 +188,11 @@ def _fail(msg: str) -> int:
     return EXIT_BAD_INPUT
 
 
+def _continue_with(argv: list[str], resume: bool = True) -> str:
+    """The cfc-tune command line that continues an interrupted run (with --resume if it saved one)."""
+    return shlex.join(["cfc-tune", *[a for a in argv if a != "--resume"], *(["--resume"] if resume else [])])
+
+
 def _interrupted() -> int:
     """EXIT_INTERRUPTED, after making sure CPython exits with it rather than dying of SIGINT.
 
@@ -358,16 +363,15 @@ def tune_main(argv: list[str] | None = None) -> int:
     except TuningInterrupted as exc:
         bar.close()
         print(f"\ninterrupted after iteration {exc.iteration}; checkpoint saved to {exc.checkpoint}.\n"
-              f"continue with: {shlex.join(['cfc-tune', *[a for a in argv if a != '--resume'], '--resume'])}",
+              f"continue with: {_continue_with(argv)}",
               file=sys.stderr)
         return _interrupted()
     except KeyboardInterrupt:  # landed outside the tuner's own handlers (e.g. before it started)
         bar.close()
         ckpt = Path(job.out) / "checkpoint.pt"
-        resume = ["--resume"] if ckpt.exists() else []
-        again = shlex.join(["cfc-tune", *[a for a in argv if a != "--resume"], *resume])
-        print(f"\ninterrupted; {'checkpoint at ' + str(ckpt) if ckpt.exists() else 'nothing saved yet'}.\n"
-              f"continue with: {again}", file=sys.stderr)
+        saved = ckpt.exists()
+        print(f"\ninterrupted; {f'checkpoint at {ckpt}' if saved else 'nothing saved yet'}.\n"
+              f"continue with: {_continue_with(argv, resume=saved)}", file=sys.stderr)
         return _interrupted()
     except (RunError, ParamError, ConfigError) as exc:
         return _fail(str(exc))
