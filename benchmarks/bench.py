@@ -242,7 +242,7 @@ def main() -> None:
         _print_grad(r)
     if (a.gpu or a.only == "gpu") and not torch.cuda.is_available():
         print("no CUDA device: GPU rows skipped", file=sys.stderr)
-    if (a.gpu or a.only == "gpu") and torch.cuda.is_available():
+    elif a.gpu or a.only == "gpu":
         report["machine"]["gpu"] = torch.cuda.get_device_name(0)
         # Noise drawn on the GPU (rng="device"); one row with the CPU stream shows its cap. Four
         # compiled shapes (the step is compiled per paths and dtype, not per noise source).

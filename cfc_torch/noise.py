@@ -65,7 +65,6 @@ class NoiseStream:
         self._gen = torch.Generator(device=where).manual_seed(seed)
         self._buf = torch.empty(0, paths, r, dtype=torch.float64, device=where)
         self._steps, self._taken = steps, 0
-        self._max_blocks = None if steps is None else -(-steps // BLOCK)
         self._lock = threading.Lock()  # held by whoever draws: the generator's blocks go out in order
         self._drawn = 0  # blocks drawn from the generator so far
         self._ready: dict[int, torch.Tensor] = {}  # drawn blocks not yet handed out, by index
@@ -88,7 +87,7 @@ class NoiseStream:
         block = self._ready.pop(i)
         self._handed += 1
         ahead = i + 1
-        if self._prefetch and (self._max_blocks is None or ahead < self._max_blocks):
+        if self._prefetch and (self._steps is None or ahead * BLOCK < self._steps):  # block `ahead` is needed
             try:
                 if self._pool is None:
                     self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfc-noise")
