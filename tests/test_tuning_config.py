@@ -1,10 +1,16 @@
 """tuning.config: presets, custom plants from dotted paths, and errors that name key, value and fix."""
 
+import sys
 import textwrap
 from pathlib import Path
 
 import pytest
-import tomllib
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # Python 3.10: the same parser, as the tomli package (a dependency there)
+    import tomli as tomllib
+
 import torch
 
 import cfc_torch
