@@ -11,6 +11,8 @@ from ._errors import GainsError as GainsError
 from ._errors import InfeasibleScenarioError as InfeasibleScenarioError
 from ._errors import NoiseError as NoiseError
 from ._errors import ScenarioError as ScenarioError
+from .barrier import BarrierBounds as BarrierBounds
+from .barrier import sampled_loop_limit as sampled_loop_limit
 from .deadzone import DeadZone as DeadZone
 from .filters import FirstOrderFilter as FirstOrderFilter
 from .filters import ImplicitLevantFilter as ImplicitLevantFilter

@@ -3,8 +3,8 @@
 The fast path (issue 4) compiles pure functions of a few packed tensors, with no autograd
 graph:
 - `forward(S, Bm, sig, eps, G)` -> next (S, Bm), where S (D, P, M) packs every float field
-  of the loop state channels-first, Bm (2, P, M) the failed/violated flags and G (4n+2, P, 1)
-  the gains; `forward_record` also returns the record of the step;
+  of the loop state channels-first, Bm (2, P, M) the failed/violated flags and G (5n+2+n·K, P, 1)
+  the gains and the barrier bounds' table; `forward_record` also returns the record of the step;
 - `vjp(S, Bm, sig, eps, G, cot_S, acc_G)` -> (cotangent of S, acc_G + cotangent of G): the
   step's vector-Jacobian product (torch.func.vjp), recomputing the step inside the kernel.
 `_adjoint.py` chains them into a reverse-mode rollout. Loops call them inside
@@ -90,12 +90,16 @@ def unpack_state(S: torch.Tensor, Bm: torch.Tensor, n: int) -> LoopState:
 
 
 def pack_gains(g: tuple[torch.Tensor, ...]) -> torch.Tensor:
-    """(c, a, gamma, sigma) (n, P, 1) and (zeta, zeta_m) (P, 1) -> G (4n+2, P, 1)."""
-    return torch.cat([*g[:4], g[4][None], g[5][None]], dim=0)
+    """(c, a, gamma, sigma) (n, P, 1), (zeta, zeta_m) (P, 1), kb offsets (n, P, 1) and kb
+    amplitudes (n·K, P, 1) -> G (5n + 2 + n·K, P, 1)."""
+    return torch.cat([*g[:4], g[4][None], g[5][None], *g[6:]], dim=0)
 
 
 def unpack_gains(G: torch.Tensor, n: int) -> tuple[torch.Tensor, ...]:
-    return (G[0:n], G[n : 2 * n], G[2 * n : 3 * n], G[3 * n : 4 * n], G[4 * n], G[4 * n + 1])
+    """The inverse of pack_gains (K follows from G's length)."""
+    k = 4 * n
+    return (G[0:n], G[n : 2 * n], G[2 * n : 3 * n], G[3 * n : k], G[k], G[k + 1], G[k + 2 : k + 2 + n],
+            G[k + 2 + n :])
 
 
 @dataclass(eq=False)

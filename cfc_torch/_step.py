@@ -22,11 +22,18 @@ from .scenario import Scenario
 __all__ = ["LoopState", "StepConfig", "step", "SIG_COLUMNS"]
 
 
-def SIG_COLUMNS(n: int) -> dict[str, slice]:
-    """Layout of the per-step signal row: t, x_d, ẋ_d, kb (n), k̇b (n), kc (n), w_int, w_late."""
+def SIG_COLUMNS(n: int, terms: int = 1) -> dict[str, slice]:
+    """Layout of the per-step signal row: t, x_d, ẋ_d, the barrier bounds' basis (n·K values
+    β_ik(t) and n·K rates β'_ik(t), channel-major), kc (n), w_int, w_late.
+
+    The step forms kb_i = o_i + Σ_k A_ik β_ik and k̇b_i = Σ_k A_ik β'_ik with the design's offset o
+    and amplitudes A from the gains rows (per candidate, differentiable). For a sum of sines
+    β = sin(ω t + φ), β' = ω cos(ω t + φ); any other kb signal is its own basis (K = 1,
+    β = kb(t), β' = k̇b(t), o = 0, A = 1).
+    """
     cols, at = {}, 0
-    for name, width in (("t", 1), ("xd", 1), ("xd_dot", 1), ("kb", n), ("kb_dot", n), ("kc", n),
-                        ("w_int", 1), ("w_late", 1)):
+    for name, width in (("t", 1), ("xd", 1), ("xd_dot", 1), ("kb_basis", n * terms), ("kb_basis_rate", n * terms),
+                        ("kc", n), ("w_int", 1), ("w_late", 1)):
         cols[name] = slice(at, at + width)
         at += width
     return cols
@@ -116,6 +123,17 @@ def _sum(rows):
     return out
 
 
+def _barrier_bounds(basis, basis_rate, offset, amplitude, n: int) -> tuple[list, list]:
+    """kb_i = o_i + Σ_k A_ik β_ik and k̇b_i = Σ_k A_ik β'_ik, each (P, 1) (see SIG_COLUMNS)."""
+    terms = len(amplitude) // n
+    kb, kb_dot = [], []
+    for i in range(n):
+        ks = range(i * terms, (i + 1) * terms)
+        kb.append(offset[i] + _sum([amplitude[j] * basis[j] for j in ks]))
+        kb_dot.append(_sum([amplitude[j] * basis_rate[j] for j in ks]))
+    return kb, kb_dot
+
+
 def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: tuple[torch.Tensor, ...],
          cfg: StepConfig, final: bool = False, stack: bool = True) -> tuple[LoopState, Record]:
     """Advance from index k to k+1 (or, with final=True, only evaluate index k).
@@ -125,7 +143,8 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
         sig: signal row at t_k, shape (cols,) (see SIG_COLUMNS).
         eps: standard normal noise ε_k, shape (paths, r); ΔW_k = sqrt(dt) ε_k, shared over P.
             Unused (may be None) when final=True.
-        gains: (c, a, gamma, sigma) shaped (n, P, 1), then (zeta, zeta_m) shaped (P, 1).
+        gains: (c, a, gamma, sigma) shaped (n, P, 1), (zeta, zeta_m) shaped (P, 1), then the
+            barrier bounds' offsets (n, P, 1) and amplitudes (n·K, P, 1) (see SIG_COLUMNS).
         stack: False returns the new carry's channel fields as tuples of rows (P, M), for the
             engine to pack all rows with one concatenation (one copy less per row).
 
@@ -137,10 +156,13 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     """
     sc = cfg.scenario
     n = sc.n
-    col = SIG_COLUMNS(n)
+    terms = gains[7].shape[0] // n
+    col = SIG_COLUMNS(n, terms)
     t = sig[col["t"]][0]
     xd, xd_dot = sig[col["xd"]][0], sig[col["xd_dot"]][0]
-    kb, kb_dot, kc = (sig[col[k]].unbind(0) for k in ("kb", "kb_dot", "kc"))
+    kc = sig[col["kc"]].unbind(0)
+    kb, kb_dot = _barrier_bounds(sig[col["kb_basis"]].unbind(0), sig[col["kb_basis_rate"]].unbind(0),
+                                 gains[6].unbind(0), gains[7].unbind(0), n)
     w_int, w_late = sig[col["w_int"]][0], sig[col["w_late"]][0]
     X, W, Z2, R, TH = (_rows(f) for f in (state.x, state.w, state.z2, state.r, state.theta))
     c, a, gamma, sigma = (g.unbind(0) for g in gains[:4])
@@ -159,14 +181,16 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     u = sc.dead_zone(v)
     e = X[0] - xd
 
-    # Constraint check at t_k (SPEC §6): |x_i| >= kc_i, or a failure at this index.
+    # Constraint check at t_k (SPEC §6): |x_i| >= kc_i, or a failure at this index. Compared as
+    # |x_i| >= kc_i, not as the ratio |x_i|/kc_i >= 1, which misses a bound kc_i <= 0 (a scenario
+    # simulated with allow_infeasible).
     ax = [xr.abs() for xr in X]
     axi = [xr.abs() for xr in laws.xi]
     q_x = [ax[i] / kc[i] for i in range(n)]
     q_xi = [axi[i] / kb[i] for i in range(n)]
-    over = q_x[0] >= 1.0
-    for q in q_x[1:]:
-        over = over | (q >= 1.0)
+    over = ax[0] >= kc[0]
+    for i in range(1, n):
+        over = over | (ax[i] >= kc[i])
     hit = over | bad_now
 
     # Running summaries: integrals over paths alive at t_k, maxima over paths not failed before t_k.

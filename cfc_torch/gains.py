@@ -1,7 +1,8 @@
 """Design gains of the controller (SPEC §3.3-3.5), with an optional population dimension.
 
 `Gains` holds the per-channel tensors ``c, a, gamma, sigma`` of shape ``(n,)`` or
-``(P, n)`` and the filter gain ``zeta`` of shape ``()`` or ``(P,)``. A leading ``P``
+``(P, n)``, the filter gain ``zeta`` of shape ``()`` or ``(P,)`` and, optionally, the barrier
+bounds ``kb`` of the design (`cfc_torch.BarrierBounds`; None: the scenario's). A leading ``P``
 runs P gain candidates side by side on the same noise (common random numbers).
 """
 
@@ -15,6 +16,8 @@ from typing import Any
 import torch
 
 from ._errors import GainsError
+from .barrier import BarrierBounds
+from .signals import Signal
 
 __all__ = ["Gains", "default_zeta_m"]
 
@@ -52,6 +55,9 @@ class Gains:
         sigma: σ-modification leakages σ_i, shape (n,) or (P, n).
         zeta: filter gain ζ (the tables' h_i), shape () or (P,).
         zeta_m: filter gain ζ_m, shape () or (P,); ``None`` means 1.1 (ζ/1.5)².
+        kb: the barrier bounds kb_i(t) of this design (SPEC §3, §9: design functions, not the
+            plant's kc_i), replacing the scenario's; ``None`` keeps the scenario's. A population
+            of bounds (offset (P, n)) goes with a population of gains.
 
     Scalars given for a per-channel field are broadcast to every channel by
     :meth:`broadcast`; validation (finite, > 0) happens at construction.
@@ -63,11 +69,15 @@ class Gains:
     sigma: torch.Tensor
     zeta: torch.Tensor
     zeta_m: torch.Tensor | None = None
+    kb: BarrierBounds | None = None
 
     def __post_init__(self) -> None:
+        if self.kb is not None and not isinstance(self.kb, BarrierBounds):
+            raise GainsError(f"Gains.kb is a {type(self.kb).__name__}; give cfc_torch.BarrierBounds (or None for the "
+                             "scenario's bounds), e.g. BarrierBounds.from_signal(cfc_torch.sines(...))")
         for f in fields(self):
             value = getattr(self, f.name)
-            if value is None:
+            if value is None or f.name == "kb":
                 continue
             t = _as_tensor(f.name, value)
             object.__setattr__(self, f.name, t)
@@ -97,6 +107,8 @@ class Gains:
         """P if any field carries a population dimension, else None."""
         sizes = {getattr(self, n).shape[0] for n in _CHANNEL_FIELDS if getattr(self, n).dim() == 2}
         sizes |= {t.shape[0] for t in (self.zeta, self.zeta_m) if t is not None and t.dim() == 1}
+        if self.kb is not None and self.kb.population is not None:
+            sizes.add(self.kb.population)
         if len(sizes) > 1:
             raise GainsError(f"Gains fields disagree on the population size P: {sorted(sizes)}; use one P for all")
         return sizes.pop() if sizes else None
@@ -130,7 +142,9 @@ class Gains:
         kw = {}
         for f in fields(self):
             t = getattr(self, f.name)
-            if t is None:
+            if f.name == "kb":
+                kw["kb"] = t.select(index) if t is not None and t.population is not None else t
+            elif t is None:
                 kw[f.name] = None
             elif (f.name in _CHANNEL_FIELDS and t.dim() == 2) or (f.name in ("zeta", "zeta_m") and t.dim() == 1):
                 kw[f.name] = t[index]
@@ -139,8 +153,12 @@ class Gains:
         return Gains(**kw)
 
     @staticmethod
-    def stack(candidates: list[Gains]) -> Gains:
-        """Stack candidates without population dimension into one population (P = len)."""
+    def stack(candidates: list[Gains], kb_default: Signal | None = None) -> Gains:
+        """Stack candidates without population dimension into one population (P = len).
+
+        Where some candidates carry their own barrier bounds and others do not, the others get
+        ``kb_default`` (the scenario's kb, a sum of sines); without it that is an error.
+        """
         if not candidates:
             raise GainsError("Gains.stack needs at least one candidate")
         n = max(g.c.numel() for g in candidates)
@@ -157,15 +175,34 @@ class Gains:
                     for g in candidates
                 ]
             )
+        own = [g.kb is not None for g in candidates]
+        if all(own):
+            kw["kb"] = BarrierBounds.stack([g.kb for g in candidates])
+        elif any(own):
+            if kb_default is None:
+                raise GainsError("Gains.stack: some candidates carry barrier bounds kb and others do not; pass "
+                                 "kb_default=scenario.kb for the others")
+            base = BarrierBounds.from_signal(kb_default)
+            kw["kb"] = BarrierBounds.stack([base if g.kb is None else g.kb for g in candidates])
         return Gains(**kw)
+
+    def with_kb(self, kb: BarrierBounds | Signal | None) -> Gains:
+        """These gains with other barrier bounds (a BarrierBounds, a sum of sines, or None)."""
+        if kb is not None and not isinstance(kb, BarrierBounds):
+            kb = BarrierBounds.from_signal(kb)
+        return Gains(**{f.name: getattr(self, f.name) for f in fields(self) if f.name != "kb"}, kb=kb)
 
     # ------------------------------------------------------------------ I/O
     def to_dict(self) -> dict[str, Any]:
-        """Plain-Python dict with keys c, a, gamma, sigma, zeta, zeta_m (zeta_m may be None)."""
-        return {
+        """Plain-Python dict with keys c, a, gamma, sigma, zeta, zeta_m (zeta_m may be None) and,
+        when the design has its own barrier bounds, kb (a table in the form of TOML's [scenario.kb])."""
+        out = {
             f.name: (None if getattr(self, f.name) is None else getattr(self, f.name).detach().cpu().tolist())
-            for f in fields(self)
+            for f in fields(self) if f.name != "kb"
         }
+        if self.kb is not None:
+            out["kb"] = self.kb.to_dict()
+        return out
 
     def to_json(self, **kwargs: Any) -> str:
         return json.dumps(self.to_dict(), **kwargs)
@@ -177,8 +214,13 @@ class Gains:
             raise GainsError(f"gains dict lacks keys {missing}; it needs c, a, gamma, sigma, zeta (zeta_m optional)")
         unknown = sorted(set(data) - {f.name for f in fields(cls)})
         if unknown:
-            raise GainsError(f"gains dict has unknown keys {unknown}; allowed: c, a, gamma, sigma, zeta, zeta_m")
-        return cls(**{k: data.get(k) for k in ("c", "a", "gamma", "sigma", "zeta", "zeta_m")})
+            raise GainsError(f"gains dict has unknown keys {unknown}; allowed: c, a, gamma, sigma, zeta, zeta_m, kb")
+        kb = data.get("kb")
+        gains = cls(**{k: data.get(k) for k in ("c", "a", "gamma", "sigma", "zeta", "zeta_m")})
+        if kb is None:
+            return gains
+        n = gains.c.shape[-1] if gains.c.dim() else None
+        return gains.with_kb(BarrierBounds.from_dict(kb, n=n))
 
     @classmethod
     def from_json(cls, text: str) -> Gains:

@@ -152,7 +152,11 @@ def law_rows(
         z_i = x[i] - w_full[i]
         xi_i = z_i - r[i]
         xi2 = xi_i * xi_i
-        K_i = kb[i] ** 4 - xi2 * xi2
+        # K = kb⁴ − ξ⁴ in factored form: near the barrier (|ξ| -> kb) the plain difference of two
+        # fourth powers cancels its leading digits (one float32 ulp of kb_3⁴ ≈ 3,000 is ~2e-4),
+        # while (kb − |ξ|) is computed exactly there (Sterbenz) and the other factors are benign.
+        abs_xi = xi_i.abs()
+        K_i = (kb[i] - abs_xi) * (kb[i] + abs_xi) * (kb[i] * kb[i] + xi2)
         pos = K_i > 0
         barrier_ok = pos if barrier_ok is None else barrier_ok & pos
         Ks_i = torch.where(pos, K_i, torch.ones_like(K_i))  # sanitised before any division or root

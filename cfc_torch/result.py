@@ -36,6 +36,8 @@ class Result:
         bridge_crossing: ([P], M) probability that a path not seen violating crossed ±kc between
             grid points (Brownian bridge), or None if not computed.
         t_final, dt, steps: the horizon.
+        barrier_onset: q0 of barrier_x and barrier_xi (simulate's argument); a tuning cost must use
+            the same q0 (tuning.cost checks it).
         warnings: messages about the scenario (e.g. infeasible bounds), empty if none.
         engine: which code path ran ("eager", "compiled", "compiled + adjoint", or
             "eager (...)" saying why the compiled path was not used).
@@ -72,6 +74,7 @@ class Result:
     t_final: float
     dt: float
     steps: int
+    barrier_onset: float = 0.8
     warnings: tuple[str, ...] = ()
     engine: str = "eager"
     final_state: Any = field(default=None, repr=False)

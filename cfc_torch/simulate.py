@@ -9,14 +9,16 @@ from collections.abc import Callable
 import torch
 import torch.utils.checkpoint
 
-from ._errors import NoiseError, ScenarioError
+from ._errors import GainsError, NoiseError, ScenarioError
 from ._step import SIG_COLUMNS, LoopState, Record, StepConfig, step
 from ._adjoint import auto_segment, rollout_with_adjoint
 from ._engine import eager_twin, get_engine, pack_gains, pack_state, unpack_state
+from .barrier import BarrierBounds
 from .gains import Gains
 from .noise import BLOCK, NoiseStream
 from .result import Result
 from .scenario import Scenario
+from .signals import SumOfSines
 
 __all__ = ["simulate", "ScenarioWarning"]
 
@@ -25,19 +27,65 @@ class ScenarioWarning(UserWarning):
     """Raised (as a warning) when an infeasible scenario is simulated on purpose."""
 
 
-def _signals(sc: Scenario, steps: int, dt: float, dtype: torch.dtype, device) -> torch.Tensor:
-    """Signal rows for k = 0..steps, shape (steps+1, cols); evaluated once, in float64."""
+def _signals(sc: Scenario, steps: int, dt: float, basis: Callable, dtype: torch.dtype, device) -> torch.Tensor:
+    """Signal rows for k = 0..steps, shape (steps+1, cols); evaluated once, in float64.
+
+    basis(t) -> (β, β') of the barrier bounds, each (T, n·K) (see _step.SIG_COLUMNS).
+    """
     t = torch.arange(steps + 1, dtype=torch.float64) * dt
     w_int = torch.ones(steps + 1, 1, dtype=torch.float64)
     w_int[-1] = 0.0  # left Riemann sums over [0, T): the last index carries no weight
     w_late = (torch.arange(steps + 1) >= steps // 2).to(torch.float64)[:, None]
+    beta, beta_rate = basis(t)
     rows = torch.cat(
-        [t[:, None], sc.reference.value(t), sc.reference.rate(t), sc.kb.value(t), sc.kb.rate(t),
-         sc.kc.value(t), w_int, w_late],
+        [t[:, None], sc.reference.value(t), sc.reference.rate(t), beta, beta_rate, sc.kc.value(t), w_int, w_late],
         dim=1,
     )
-    assert rows.shape[1] == SIG_COLUMNS(sc.n)["w_late"].stop  # internal layout, not user input
+    assert rows.shape[1] == SIG_COLUMNS(sc.n, beta.shape[1] // sc.n)["w_late"].stop  # internal layout
     return rows.to(dtype=dtype, device=device)
+
+
+def _barrier_design(sc: Scenario, gains: Gains, P: int, dtype, device) -> tuple[Callable, torch.Tensor, torch.Tensor]:
+    """The barrier bounds of the run as (basis, offsets (n, P, 1), amplitudes (n·K, P, 1)).
+
+    gains.kb when the design carries bounds, else the scenario's kb: a sum of sines gives its
+    own table; any other signal is its own basis with offset 0 and amplitude 1.
+    """
+    n = sc.n
+    kb = gains.kb
+    if kb is None and isinstance(sc.kb, SumOfSines):
+        kb = BarrierBounds.from_signal(sc.kb)
+    if kb is None:
+        def signal_basis(t):
+            return sc.kb.value(t), sc.kb.rate(t)
+
+        ones = torch.ones(n, P, 1, dtype=dtype, device=device)
+        return signal_basis, torch.zeros_like(ones), ones
+    if kb.n != n:
+        raise GainsError(f"Gains.kb has {kb.n} channels; the scenario has n = {n}")
+    omega, phase = kb.omega, kb.phase
+
+    def sine_basis(t):
+        arg = omega * t[:, None, None] + phase  # (T, n, K)
+        return torch.sin(arg).reshape(t.shape[0], -1), (omega * torch.cos(arg)).reshape(t.shape[0], -1)
+
+    off, amp = kb.to(dtype=dtype, device=device)  # (P', n), (P', n, K)
+    off = off.expand(P, n).t().unsqueeze(-1)
+    amp = amp.expand(P, n, kb.terms).permute(1, 2, 0).reshape(n * kb.terms, P, 1)
+    return sine_basis, off, amp
+
+
+def _check_barrier_design(sc: Scenario, gains: Gains, t_final: float) -> list[str]:
+    """Reasons the design's own bounds gains.kb reach <= 0 on [0, t_final] (raised unless allowed)."""
+    if gains.kb is None:
+        return []
+    mins = gains.kb.minimum(t_final).reshape(-1, sc.n)
+    reasons = [f"Gains.kb_{i + 1} (candidate {p}) reaches {float(mins[p, i]):.3g} <= 0 on [0, {t_final:g}] s: the "
+               "barrier is undefined there" for p in range(mins.shape[0]) for i in range(sc.n) if mins[p, i] <= 0]
+    if reasons and not sc.allow_infeasible:
+        raise GainsError("; ".join(reasons[:3]) + (f" (and {len(reasons) - 3} more)" if len(reasons) > 3 else "")
+                         + ". Give bounds > 0 over the horizon (offset above the sum of |amplitude|)")
+    return reasons
 
 
 def _initial_state(sc: Scenario, P: int, M: int, dtype, device) -> LoopState:
@@ -142,7 +190,7 @@ def simulate(
     if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
         raise ScenarioError(f"checkpoint_every = {checkpoint_every!r}; give an int >= 1 (e.g. 200) or None")
 
-    reasons = sc.require_feasible(t_final)
+    reasons = sc.require_feasible(t_final) + _check_barrier_design(sc, gains, t_final)
     for msg in reasons:
         warnings.warn(f"{sc.name}: {msg}", ScenarioWarning, stacklevel=2)
 
@@ -193,11 +241,13 @@ def simulate(
 
     P = gains.population
     c_, a_, gam_, sig_, zeta_, zeta_m_ = gains.broadcast(sc.n, dtype=dtype, device=device)
-    g = (*(t.t().unsqueeze(-1) for t in (c_, a_, gam_, sig_)), zeta_, zeta_m_)  # (n, P, 1) x4, (P, 1) x2
     Pn = 1 if P is None else P
+    basis, kb_off, kb_amp = _barrier_design(sc, gains, Pn, dtype, device)
+    # (n, P, 1) x4, (P, 1) x2, then the barrier bounds (n, P, 1) and (n·K, P, 1)
+    g = (*(t.t().unsqueeze(-1) for t in (c_, a_, gam_, sig_)), zeta_, zeta_m_, kb_off, kb_amp)
     cfg = StepConfig(scenario=sc, dt=float(dt), barrier_onset=float(barrier_onset), state_limit=float(state_limit),
                      brownian_bridge=bool(brownian_bridge))
-    sig = _signals(sc, steps, dt, dtype, device)
+    sig = _signals(sc, steps, dt, basis, dtype, device)
     state = _initial_state(sc, Pn, M, dtype, device)
 
     need_grad = torch.is_grad_enabled() and any(t.requires_grad for t in g)
@@ -285,8 +335,8 @@ def simulate(
         barrier_xi=out(state.barrier_xi), max_abs_e=out(state.max_abs_e), max_abs_u=out(state.max_abs_u),
         max_abs_v=out(state.max_abs_v), peak_x=out(state.peak_x), peak_xi=out(state.peak_xi),
         min_margin_x=out(state.min_margin_x), min_margin_xi=out(state.min_margin_xi), bridge_crossing=bridge,
-        t_final=float(steps * dt), dt=float(dt), steps=steps, warnings=tuple(reasons), engine=engine_name,
-        final_state=state,
+        t_final=float(steps * dt), dt=float(dt), steps=steps, barrier_onset=float(barrier_onset),
+        warnings=tuple(reasons), engine=engine_name, final_state=state,
     )
 
 

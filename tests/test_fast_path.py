@@ -23,7 +23,11 @@ def _gains(sc, requires_grad: bool):
     pg = sc.paper_gains
     leaves = {k: getattr(pg, k).clone().requires_grad_(requires_grad) for k in ("c", "a", "gamma", "sigma", "zeta")}
     leaves["zeta_m"] = C.gains.default_zeta_m(pg.zeta).clone().requires_grad_(requires_grad)
-    return leaves, C.Gains(**leaves)
+    base = C.BarrierBounds.from_signal(sc.kb)
+    kb = {"kb_offset": base.offset.clone().requires_grad_(requires_grad),
+          "kb_amplitude": base.amplitude.clone().requires_grad_(requires_grad)}
+    bounds = C.BarrierBounds(offset=kb["kb_offset"], amplitude=kb["kb_amplitude"], omega=base.omega, phase=base.phase)
+    return {**leaves, **kb}, C.Gains(**leaves, kb=bounds)
 
 
 def _cost(res):

@@ -83,3 +83,32 @@ def test_weights_are_validated():
         CostWeights(peak=-1.0)
     with pytest.raises(ValueError, match="tracking"):
         CostWeights(tracking=math.nan)
+
+
+def test_cost_refuses_a_result_simulated_with_another_barrier_onset(ex1):
+    res = cfc_torch.simulate(ex1, ex1.paper_gains, t_final=0.05, n_paths=2, seed=1, record_every=None,
+                             barrier_onset=0.6)
+    assert res.barrier_onset == 0.6
+    cost(res, CostWeights(barrier_onset=0.6))  # the same q0: accepted
+    with pytest.raises(ValueError, match="q0 = 0.6"):
+        cost(res, CostWeights(barrier_onset=0.8))
+
+
+def test_gradient_with_barrier_bounds_in_the_design_space(ex1):
+    # kb's scales are differentiated like the gains: autodiff against a CRN central difference.
+    from tuning.params import barrier_limits
+
+    w = CostWeights(barrier_onset=0.1)
+    space = GainSpace(start=ex1.paper_gains, n=3, tune=("c", "kb"), kb_base=cfc_torch.BarrierBounds.from_signal(ex1.kb),
+                      kb_limit=barrier_limits(3, 1e-3))
+    theta = space.to_theta().requires_grad_(True)
+    cv, _ = _J(ex1, space, theta, w, t_final=0.3, paths=8, seed=3)
+    cv.total.backward()
+    assert theta.grad[3:].abs().min() > 0  # every kb scale moves the cost
+    h = 1e-6
+    e = torch.zeros(space.dim, dtype=torch.float64)
+    e[4] = h
+    with torch.no_grad():
+        plus, _ = _J(ex1, space, theta + e, w, t_final=0.3, paths=8, seed=3)
+        minus, _ = _J(ex1, space, theta - e, w, t_final=0.3, paths=8, seed=3)
+    assert float((plus.total - minus.total) / (2 * h)) == pytest.approx(float(theta.grad[4]), rel=1e-4)

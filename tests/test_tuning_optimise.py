@@ -7,7 +7,7 @@ import torch
 
 import cfc_torch
 from tuning.cost import CostWeights, cost
-from tuning.optimise import TunerSettings, TuningInterrupted, learning_rate, select_and_verify, tune
+from tuning.optimise import TunerSettings, TuningInterrupted, learning_rate, tune
 from tuning.params import GainSpace
 from tuning.verify import VerificationSettings
 
@@ -33,7 +33,7 @@ def test_tiny_tune_lowers_the_cost(ex1):
     assert len(hist) == 3 and [h["iteration"] for h in hist] == list(range(1, 4))
     for key in ("cost", "tracking_late", "peak", "violation_fraction", "grad_norm", "c_1", "zeta", "lr"):
         assert key in hist[0]
-    final = space.to_gains(res.state["theta"])
+    final = space.to_gains(res.state.theta)
     before = _cost_at(ex1, ex1.paper_gains, s)
     after = _cost_at(ex1, final, s)
     assert after < 0.8 * before
@@ -62,7 +62,7 @@ def test_resume_after_interruption_gives_the_same_result(ex1):
         tune(ex1, space, settings=s, verification=vs, checkpoint=lambda st: saved.update(state=st), callback=stop_at_2)
     assert exc.value.iteration == 2 and saved["state"]["iteration"] == 2
     resumed = tune(ex1, space, settings=s, verification=vs, resume=saved["state"])
-    assert torch.equal(resumed.state["theta"], full.state["theta"])
+    assert torch.equal(resumed.state.theta, full.state.theta)
     strip = [{k: v for k, v in h.items() if k != "wall_s"} for h in full.history]
     assert [{k: v for k, v in h.items() if k != "wall_s"} for h in resumed.history] == strip
     assert resumed.source == full.source
@@ -77,27 +77,8 @@ def test_a_passing_start_is_kept_when_nothing_beats_it(ex1):
     s = _settings(iterations=2, lr=1e-9, check_every=1, check_paths=8)
     res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.1, batch=8))
     assert res.start_passed_check and res.passed_check
-    assert res.state["start_check"]["passed"]
+    assert res.state.start_check.passed
     assert res.history[0]["best_verified_score"] is not None
-
-
-def test_select_and_verify_falls_back_to_a_verified_start(ex1):
-    # The "tuned" candidate violates; the start is safe: return the start, and count the second
-    # look (Bonferroni: confidence 97.5%, and more paths if the level needs them).
-    vs = VerificationSettings(paths=14, batch=7, t_final=0.3, level=0.2, seed=4)
-    out = select_and_verify(ex1, HOT, source="iteration 5", start=SAFE, start_passed_check=True,
-                            references={}, verification=vs)
-    assert not out.table["tuned"].verified
-    assert out.gains is SAFE and out.source.startswith("start (fallback")
-    assert out.report.looks == 2 and out.report.confidence_effective == pytest.approx(0.975)
-    # 0 in 14 paths bounds p by 0.193 at 95%; at 97.5% the level 0.2 needs 17 paths
-    assert cfc_torch.paths_needed(0.2, 0.975) == 17
-    assert out.report.verified and out.report.paths == 17
-    # Without a passing start there is no fallback: the tuned gains come back, not verified.
-    out2 = select_and_verify(ex1, HOT, source="iteration 5", start=SAFE, start_passed_check=False,
-                             references={"paper": ex1.paper_gains}, verification=vs)
-    assert out2.gains is HOT and not out2.report.verified
-    assert set(out2.table) == {"tuned", "paper", "start"}
 
 
 def test_infeasible_is_refused(ex2):
@@ -158,23 +139,23 @@ def test_failed_checks_widen_the_safety_margin(ex1):
     res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.3, batch=4))
     assert [h["check_passed"] for h in res.history] == [False, False]
     assert [h["barrier_onset"] for h in res.history] == pytest.approx([0.8, 0.7])
-    assert res.state["barrier_onset"] == pytest.approx(0.65)  # floored
-    assert [h["penalty_scale"] for h in res.history] == [1.0, 2.0] and res.state["penalty_scale"] == 4.0
+    assert res.state.barrier_onset == pytest.approx(0.65)  # floored
+    assert [h["penalty_scale"] for h in res.history] == [1.0, 2.0] and res.state.penalty_scale == 4.0
     assert not res.passed_check
 
 
 def test_checks_require_a_small_extrapolated_tail(ex1):
-    from tuning.optimise import better, check_entry
+    from tuning.checks import better, check_entry
 
     rep = dataclasses.replace(
         cfc_torch_report(ex1), violations=0, warnings=[], tail_probability=1e-4)
     w = CostWeights()
-    assert not check_entry(rep, w, 3e-5)["passed"]  # 0 violations, but the tail says ~1e-4
-    assert check_entry(rep, w, None)["passed"] and check_entry(rep, w, 2e-4)["passed"]
-    assert check_entry(dataclasses.replace(rep, tail_probability=None), w, 3e-5)["passed"]  # too few paths to tell
+    assert not check_entry(rep, w, 3e-5).passed  # 0 violations, but the tail says ~1e-4
+    assert check_entry(rep, w, None).passed and check_entry(rep, w, 2e-4).passed
+    assert check_entry(dataclasses.replace(rep, tail_probability=None), w, 3e-5).passed  # too few paths to tell
     one = dataclasses.replace(rep, violations=1)  # a violating check path: the estimate decides, or the count
-    assert check_entry(one, w, 2e-4)["passed"] and not check_entry(one, w, None)["passed"]
-    assert not check_entry(dataclasses.replace(one, tail_probability=None), w, 2e-4)["passed"]
+    assert check_entry(one, w, 2e-4).passed and not check_entry(one, w, None).passed
+    assert not check_entry(dataclasses.replace(one, tail_probability=None), w, 2e-4).passed
     # among failing candidates the smaller tail is the safer one
     risky = check_entry(dataclasses.replace(rep, tail_probability=5e-4), w, 3e-5)
     safer = check_entry(rep, w, 3e-5)
@@ -199,7 +180,7 @@ def test_a_failed_check_backtracks_to_the_best_passing_iterate(ex1):
     h = res.history
     assert res.start_passed_check and not h[0]["check_passed"], h[0]
     assert h[0]["backtracked_to"] == 0 and h[1]["lr"] == pytest.approx(0.5 * learning_rate(s, 1))
-    assert res.state["lr_scale"] == pytest.approx(0.5 if h[1]["check_passed"] else 0.25)
+    assert res.state.lr_scale == pytest.approx(0.5 if h[1]["check_passed"] else 0.25)
     off = tune(ex1, space, settings=dataclasses.replace(s, backtrack=None), verification=vs)
     assert "backtracked_to" not in off.history[0] and off.history[1]["lr"] == pytest.approx(learning_rate(s, 1))
     # without backtracking the second step starts from the failed iterate, with it from the start

@@ -34,7 +34,8 @@ from .config import Config, ConfigError, load_config, preset_scenario
 from .cost import CostWeights
 from .io import write_json
 from .optimise import TunerSettings, TuningInterrupted, minibatch_horizon
-from .params import GainSpace, ParamError, gentle_start, parse_tune
+from .params import KB_EDGE_FRACTION, GainSpace, ParamError, barrier_limits, gentle_start, parse_tune
+from .settings import RiskConstraint
 from .report import comparison_table
 from .run import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_NOT_VERIFIED, EXIT_VERIFIED, RunError, TuneJob, run_job
 from .seeds import SeedError
@@ -216,11 +217,14 @@ def _tune_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     p.add_argument("--out", type=Path, required=True, help="output folder (gains.json, history.csv, report.txt, checkpoint.pt)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    p.add_argument("--tune", help="gains to tune, comma-separated (default: c,a,gamma,sigma,zeta)")
+    p.add_argument("--tune", help="gains to tune, comma-separated, of c,a,gamma,sigma,zeta,zeta_m,kb (default: "
+                   "c,a,gamma,sigma,zeta; kb: one scale per channel on the barrier bounds kb_i(t))")
     p.add_argument("--start", default="auto",
                    help="start gains: 'auto' (default: check the paper gains and their gentle variant, start from "
                         "the better), 'paper', 'gentle' (every c_i = c_min + 0.1) or a gains JSON file")
     p.add_argument("--c-min", type=float, help="floor of c (default 1.5, SPEC §3.3)")
+    p.add_argument("--kb-edge", type=float, help="with --tune ...,kb: the fraction of the sampled loop's stability "
+                   "edge dt·kb_i⁴/4 = 2 that tuned bounds may reach on channels 2..n (default 0.75)")
     g = p.add_argument_group("tuner")
     g.add_argument("--iterations", type=int, help="optimiser iterations (default 40)")
     g.add_argument("--paths", type=int, help="paths per minibatch (default 256)")
@@ -241,6 +245,10 @@ def _tune_parser() -> argparse.ArgumentParser:
                    "autodiff, comma-separated, or 'none' (default: zeta,zeta_m)")
     g.add_argument("--fd-step", type=float, help="central-difference step in log-gain units (default 0.05)")
     g.add_argument("--random-search", type=int, help="also run the random-search baseline with N candidates")
+    g.add_argument("--risk", action=argparse.BooleanOptionalAction, default=None,
+                   help="safety as a constraint: minimise tracking subject to CVaR of the worst constraint ratio, "
+                        "an augmented Lagrangian driven by the checks (settings: [risk] in --config); --no-risk: "
+                        "the margin-penalty cost")
     v = p.add_argument_group("verification")
     v.add_argument("--verify-paths", type=int, help="held-out paths (default 3000)")
     v.add_argument("--verify-batch", type=int, help="paths per simulate call (default 1000)")
@@ -276,6 +284,8 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
                  compile=compile_, fd_step=args.fd_step,
                  zeroth_order=None if args.zeroth_order is None else tuple(
                      n.strip() for n in args.zeroth_order.split(",") if n.strip() and n.strip() != "none"))
+    if args.risk is not None:
+        cfgt["risk"] = (cfgt.get("risk") or RiskConstraint()) if args.risk else None
     settings = _settings(TunerSettings, cfgt, flags, "tuner settings")
     if patience is not None:
         settings = dataclasses.replace(settings, patience=None if patience == 0 else patience)
@@ -306,7 +316,13 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
         start = gentle_start(start, scenario.n, c_min)
     elif mode == "auto" and "c" in tune_names:  # with c fixed the gentle variant is no point of the search
         candidates = {nominal: start, "gentle": gentle_start(start, scenario.n, c_min)}
-    space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=cfg.box if cfg else {})
+    kb_edge = args.kb_edge if args.kb_edge is not None else (cfg.kb_edge if cfg and cfg.kb_edge is not None
+                                                             else KB_EDGE_FRACTION)
+    kb_base = (cfc_torch.BarrierBounds.from_signal(scenario.kb)
+               if start.kb is None and isinstance(scenario.kb, cfc_torch.SumOfSines) else None)
+    space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=cfg.box if cfg else {},
+                      kb_base=kb_base, kb_limit=barrier_limits(scenario.n, scenario.dt, kb_edge),
+                      kb_horizon=scenario.t_final)
     refs = {}
     if scenario.paper_gains is not None:
         refs["paper"] = scenario.paper_gains if start is not scenario.paper_gains else start

@@ -49,14 +49,20 @@ would otherwise be silently ignored). Errors name the file, the key, the value a
     zeta = 20.0
 
     [tune]                         # tuner settings (TunerSettings names) and:
-    gains = ["c", "zeta"]          # which gains are tuned (default: c, a, gamma, sigma, zeta)
+    gains = ["c", "zeta", "kb"]    # which gains are tuned (default: c, a, gamma, sigma, zeta);
+                                   # "kb": one scale per channel on the barrier bounds kb_i(t)
     c_min = 1.5
+    kb_edge = 0.75                 # tuned kb_i keep dt·kb_i⁴/4 <= kb_edge · 2 (channels 2..n, SPEC §9)
     iterations = 40
     paths = 128
     horizon = 5.0
 
     [box]                          # search box of gain - floor, per gain: [lo, hi]
     gamma = [1e-2, 1e6]
+
+    [risk]                         # safety as a constraint (RiskConstraint names); absent: margin penalty
+    beta = 0.9
+    target = 0.85
 
     [cost]                         # CostWeights names
     [verify]                       # VerificationSettings names (paths, batch, level, confidence, ...)
@@ -98,7 +104,7 @@ from cfc_torch import (
 )
 
 from .cost import CostWeights
-from .optimise import TunerSettings
+from .settings import RiskConstraint, TunerSettings
 from .params import GAIN_NAMES
 from .verify import VerificationSettings
 
@@ -118,6 +124,7 @@ class Config:
         start: start gains, or None (the scenario's paper gains).
         tune: names of the tuned gains, or None (the default).
         c_min: floor of c, or None (1.5).
+        kb_edge: fraction of the sampled-loop edge that tuned kb may reach, or None (0.75).
         tuner, cost, verify: keyword overrides for TunerSettings, CostWeights, VerificationSettings.
         box: search-box overrides.
         random_search: candidates of the baseline, or None.
@@ -128,6 +135,7 @@ class Config:
     start: Gains | None = None
     tune: list[str] | None = None
     c_min: float | None = None
+    kb_edge: float | None = None
     tuner: dict[str, Any] = field(default_factory=dict)
     cost: dict[str, Any] = field(default_factory=dict)
     verify: dict[str, Any] = field(default_factory=dict)
@@ -359,18 +367,28 @@ def _settings_table(where: str, table: Any, section: str, cls: type, extra: set[
 def parse_config(data: dict[str, Any], *, where: str = "config", base: Path | None = None) -> Config:
     """A parsed TOML document -> Config (see the module docstring for the keys)."""
     base = Path(".") if base is None else base
-    _check_keys(where, data, "top level", {"scenario", "start", "tune", "box", "cost", "verify", "baseline"})
+    _check_keys(where, data, "top level", {"scenario", "start", "tune", "risk", "box", "cost", "verify", "baseline"})
     cfg = Config(path=where)
     if "scenario" in data:
         cfg.scenario = _scenario(where, data["scenario"], base)
     if "start" in data:
         cfg.start = _gains(where, data["start"])
-    tune = _settings_table(where, data.get("tune", {}), "tune", TunerSettings, {"gains", "c_min"})
+    tune = _settings_table(where, data.get("tune", {}), "tune", TunerSettings, {"gains", "c_min", "kb_edge"})
     if "gains" in tune:
         g = tune.pop("gains")
         cfg.tune = [g] if isinstance(g, str) else list(g)
     if "c_min" in tune:
         cfg.c_min = tune.pop("c_min")
+    if "kb_edge" in tune:
+        cfg.kb_edge = tune.pop("kb_edge")
+    if "risk" in tune:
+        raise ConfigError(f"{where}: [tune] risk: give the risk constraint as its own table [risk] (RiskConstraint names)")
+    if "risk" in data:
+        risk = _settings_table(where, data["risk"], "risk", RiskConstraint)
+        try:
+            tune["risk"] = RiskConstraint(**risk)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: [risk]: {exc}") from exc
     cfg.tuner = tune
     cfg.cost = _settings_table(where, data.get("cost", {}), "cost", CostWeights)
     cfg.verify = _settings_table(where, data.get("verify", {}), "verify", VerificationSettings)

@@ -42,7 +42,8 @@ import torch
 
 from cfc_torch import Result
 
-__all__ = ["PART_NAMES", "CostValue", "CostWeights", "cost", "performance"]
+__all__ = ["PART_NAMES", "CostValue", "CostWeights", "augmented_lagrangian", "cost", "performance", "worst_ratio",
+           "worst_ratio_cvar"]
 
 PART_NAMES = ("tracking_late", "tracking", "effort", "barrier", "peak", "failure", "violation")
 
@@ -116,6 +117,11 @@ def cost(result: Result, weights: CostWeights = CostWeights()) -> CostValue:
         upstream) is replaced by the failure penalty so it cannot spread through the mean.
     """
     w = weights
+    if result.barrier_onset != w.barrier_onset:
+        raise ValueError(
+            f"the result's barrier integrals start at q0 = {result.barrier_onset:g} but CostWeights.barrier_onset = "
+            f"{w.barrier_onset:g}; simulate with barrier_onset=weights.barrier_onset"
+        )
     T = result.steps * result.dt
     Tl = result.late_duration
     f64 = torch.float64
@@ -160,3 +166,36 @@ def performance(result: Result, weights: CostWeights = CostWeights()) -> torch.T
         per = (w.tracking_late * result.int_e2_late.to(f64) / Tl + w.tracking * result.int_e2.to(f64) / T
                + w.effort * result.int_u2.to(f64) / T)
         return per.mean(-1)
+
+
+def worst_ratio(result: Result) -> torch.Tensor:
+    """ρ per path: max over channels and time of |x_i|/kc_i and |ξ_i|/kb_i, shape ([P], M), float64.
+
+    ρ >= 1 where a path violated or crossed a barrier; differentiable (through the peaks).
+    """
+    return torch.maximum(result.peak_x.amax(-1), result.peak_xi.amax(-1)).to(torch.float64)
+
+
+def worst_ratio_cvar(result: Result, beta: float) -> torch.Tensor:
+    """CVaR_β of ρ: the mean of the worst ceil((1 − β) M) paths' worst ratios, shape () or (P,).
+
+    The empirical conditional value at risk (Rockafellar & Uryasev 2000): convex in the per-path
+    values, with a gradient through every path of the tail. CVaR_β(ρ) <= 1 implies that at most
+    a share 1 − β of the paths violate (the chance constraint's conservative convex bound).
+    """
+    if not (0.0 < beta < 1.0):
+        raise ValueError(f"beta = {beta!r}; give a CVaR level in (0, 1), e.g. 0.9")
+    rho = worst_ratio(result)
+    m = rho.shape[-1]
+    k = max(1, math.ceil((1.0 - beta) * m))
+    return torch.topk(rho, k, dim=-1).values.mean(-1)
+
+
+def augmented_lagrangian(g: torch.Tensor, multiplier: float, penalty: float) -> torch.Tensor:
+    """ψ(g; λ, μ) = (max(0, λ + μ g)² − λ²) / (2μ) for the constraint g <= 0.
+
+    The standard augmented Lagrangian term of an inequality constraint (Bertsekas 1982; Nocedal &
+    Wright §17.4): its gradient is max(0, λ + μ g) ∇g, the multiplier estimate times ∇g; the
+    outer update is λ <- max(0, λ + μ g).
+    """
+    return (torch.relu(multiplier + penalty * g) ** 2 - multiplier**2) / (2.0 * penalty)

@@ -14,6 +14,13 @@ overflow never happens, and the gradient never vanishes abruptly (no clamp).
 The inverse is closed-form: θ = log(hi (d - lo) / (hi - d)) with d = g - f.
 
 The same box is the random-search baseline's (tuning.random_search samples log-uniformly in it).
+
+The barrier bounds (tune name ``kb``) enter as one log-scale s_i per channel on the offset and
+the amplitude of kb_i(t) together (`cfc_torch.BarrierBounds.scaled`): kb_i(t) = s_i · kb_i^0(t),
+where kb^0 are the start's bounds (`GainSpace.kb_base`). A positive scale keeps every bound
+> 0 over the horizon (its zeros and sign are kb^0's) and leaves B_i = ξ_i k̇b_i/kb_i unchanged;
+s_i lives in the box (lo, hi) like any gain (floor 0), and hi is capped per channel by
+`GainSpace.kb_limit`: the largest kb_i(t) the sampled loop tolerates (`barrier_limits`, SPEC §9).
 """
 
 from __future__ import annotations
@@ -24,13 +31,14 @@ from dataclasses import dataclass, field
 
 import torch
 
-from cfc_torch import Gains
+from cfc_torch import BarrierBounds, Gains, sampled_loop_limit
 from cfc_torch.gains import default_zeta_m
 
-__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "GainSpace", "ParamError", "gentle_start", "parse_tune"]
+__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "KB_EDGE_FRACTION", "GainSpace", "ParamError", "barrier_limits", "gentle_start",
+           "parse_tune"]
 
-GAIN_NAMES = ("c", "a", "gamma", "sigma", "zeta", "zeta_m")
-_CHANNEL = ("c", "a", "gamma", "sigma")
+GAIN_NAMES = ("c", "a", "gamma", "sigma", "zeta", "zeta_m", "kb")
+_CHANNEL = ("c", "a", "gamma", "sigma", "kb")
 DEFAULT_TUNE = ("c", "a", "gamma", "sigma", "zeta")
 
 # Search box for g - floor, per gain: (lo, hi). Wide on purpose (decades); the theory only
@@ -42,7 +50,26 @@ DEFAULT_BOX: dict[str, tuple[float, float]] = {
     "sigma": (1e-3, 1e2),
     "zeta": (1.0, 1e3),
     "zeta_m": (1e-1, 1e6),
+    "kb": (0.25, 4.0),  # scale of the start's barrier bounds; hi is also capped by GainSpace.kb_limit
 }
+
+#: Default fraction of the explicit-Euler edge dt·kb⁴/4 = 2 that the tuned kb may reach (SPEC §9).
+KB_EDGE_FRACTION = 0.75
+
+
+def barrier_limits(n: int, dt: float, fraction: float = KB_EDGE_FRACTION) -> tuple[float, ...]:
+    """The largest kb_i(t) per channel that the tuner admits: (inf, L, ..., L).
+
+    L = cfc_torch.sampled_loop_limit(dt, fraction): channels 2..n carry the term −(1/4) ξ_i K_i
+    of (39), (53), a linear gain ≈ kb_i⁴/4 that explicit Euler with the control held over dt
+    keeps stable only while dt·kb_i⁴/4 < 2; the default fraction keeps it <= 1.5 (at dt = 1e-3:
+    kb_i <= 8.80). Channel 1's law (25) has no such term.
+    """
+    if not (isinstance(fraction, (int, float)) and 0 < fraction <= 1):
+        raise ParamError(f"kb_edge = {fraction!r}; give the fraction of the sampled-loop edge dt·kb⁴/4 = 2 that kb may "
+                         f"reach, in (0, 1] (default {KB_EDGE_FRACTION})")
+    lim = sampled_loop_limit(dt, fraction)
+    return (math.inf,) + (lim,) * (n - 1)
 
 
 class ParamError(ValueError):
@@ -65,17 +92,20 @@ def parse_tune(spec: str | Iterable[str] | None) -> tuple[str, ...]:
     return tuple(n for n in GAIN_NAMES if n in names)  # canonical order
 
 
-def _forward(theta: torch.Tensor, floor: float, lo: float, hi: float) -> torch.Tensor:
+def _forward(theta: torch.Tensor, floor: float, lo: float, hi: float | torch.Tensor) -> torch.Tensor:
+    """floor + (lo + e^θ)/(1 + e^θ/hi); hi may be a tensor broadcasting against θ (one per entry)."""
+    hi_t = torch.as_tensor(hi, dtype=theta.dtype, device=theta.device)
     log_d = torch.logaddexp(theta, torch.full_like(theta, math.log(lo))) - torch.nn.functional.softplus(
-        theta - math.log(hi)
+        theta - torch.log(hi_t)
     )
     # The clamp only removes round-off (an ulp past lo or hi); the map's slope is ~0 there anyway.
-    return floor + torch.clamp(torch.exp(log_d), lo, hi)
+    return floor + torch.minimum(torch.clamp(torch.exp(log_d), min=lo), hi_t)
 
 
-def _inverse(value: torch.Tensor, floor: float, lo: float, hi: float) -> torch.Tensor:
+def _inverse(value: torch.Tensor, floor: float, lo: float, hi: float | torch.Tensor) -> torch.Tensor:
     d = value.to(torch.float64) - floor
-    return torch.log(hi * (d - lo) / (hi - d))
+    hi_t = torch.as_tensor(hi, dtype=torch.float64)
+    return torch.log(hi_t * (d - lo) / (hi_t - d))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -89,10 +119,17 @@ class GainSpace:
             zeta alone keeps ζ_m tied to ζ by SPEC §3.5 (if the start has no explicit ζ_m);
             naming zeta_m makes it a free gain of its own.
         c_min: floor of c (SPEC §3.3: the theory asks c_i > 3/2).
-        box: per gain, (lo, hi) for g - floor; missing names use DEFAULT_BOX.
+        box: per gain, (lo, hi) for g - floor; missing names use DEFAULT_BOX. For kb, the box
+            bounds the scale s_i of the start's bounds (module docstring).
+        kb_base: the barrier bounds at scale 1: the start's own (start.kb), else these (the
+            scenario's kb as a table, `BarrierBounds.from_signal(scenario.kb)`); needed when kb
+            is tuned.
+        kb_limit: the largest kb_i(t) admitted per channel (n values, inf for none), e.g.
+            `barrier_limits(n, dt)`; the scale's upper end is min(hi, kb_limit_i / max_t kb^0_i).
+        kb_horizon: the horizon over which max_t kb^0_i(t) is taken (seconds; default 30).
 
     θ is a flat float64 vector: for each tuned gain in GAIN_NAMES order, n entries
-    (channel gains) or 1 (zeta, zeta_m). See :meth:`layout`.
+    (channel gains, kb) or 1 (zeta, zeta_m). See :meth:`layout`.
     """
 
     start: Gains
@@ -100,11 +137,26 @@ class GainSpace:
     tune: tuple[str, ...] = DEFAULT_TUNE
     c_min: float = 1.5
     box: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    kb_base: BarrierBounds | None = None
+    kb_limit: tuple[float, ...] | None = None
+    kb_horizon: float = 30.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tune", parse_tune(self.tune))
         if self.start.population is not None:
             raise ParamError("GainSpace.start has a population dimension; give one candidate (Gains.select(i))")
+        if self.start.kb is not None:
+            object.__setattr__(self, "kb_base", self.start.kb)
+        if "kb" in self.tune and self.kb_base is None:
+            raise ParamError("tune names kb, but there are no barrier bounds to scale: give the start gains a kb table, "
+                             "or GainSpace(kb_base=BarrierBounds.from_signal(scenario.kb))")
+        if self.kb_base is not None and self.kb_base.n != self.n:
+            raise ParamError(f"kb_base has {self.kb_base.n} channels; the scenario has n = {self.n}")
+        if self.kb_limit is not None:
+            lim = tuple(float(v) for v in self.kb_limit)
+            if len(lim) != self.n or not all(v > 0 for v in lim):
+                raise ParamError(f"kb_limit = {self.kb_limit!r}; give {self.n} values > 0 (inf for no limit)")
+            object.__setattr__(self, "kb_limit", lim)
         if not (isinstance(self.c_min, (int, float)) and math.isfinite(self.c_min) and self.c_min >= 0):
             raise ParamError(f"c_min = {self.c_min!r}; give a finite number >= 0 (the theory asks c_i > 3/2)")
         full = dict(DEFAULT_BOX)
@@ -122,12 +174,19 @@ class GainSpace:
         # The start of every tuned gain must lie strictly inside its box.
         for name in self.tune:
             val = self.start_value(name)
-            lo, hi = self.bounds(name)
+            lo, hi = self.limits(name)
             with torch.no_grad():
                 bad = (val <= lo) | (val >= hi)
             if bool(bad.any()):
+                if name == "kb":
+                    raise ParamError(
+                        f"the start's barrier bounds kb (scale 1) lie outside the kb box: scales ({float(lo[0]):g}, "
+                        f"{[round(v, 4) for v in hi.tolist()]}) per channel; kb_limit {list(self.kb_limit or ())} "
+                        "keeps dt·kb_i⁴/4 inside the sampled loop's stable range (SPEC §9). Lower the start's kb, or "
+                        "raise kb_edge / the kb box"
+                    )
                 raise ParamError(
-                    f"start {name} = {val.tolist()} is outside the search box ({lo:g}, {hi:g})"
+                    f"start {name} = {val.tolist()} is outside the search box ({float(lo.min()):g}, {float(hi.max()):g})"
                     + (f" (c must exceed c_min = {self.c_min:g}, SPEC §3.3)" if name == "c" else "")
                     + "; change the start gains, or widen the box (config [box] or GainSpace(box=...))"
                 )
@@ -137,9 +196,25 @@ class GainSpace:
         return float(self.c_min) if name == "c" else 0.0
 
     def bounds(self, name: str) -> tuple[float, float]:
-        """(lowest, highest) value of the gain itself (floor + box), both excluded."""
+        """(lowest, highest) value of the gain itself (floor + box), both excluded.
+
+        For kb: the box of the scale, before the per-channel cap of `limits`.
+        """
         lo, hi = self.box[name]
         return self.floor(name) + lo, self.floor(name) + hi
+
+    def _hi(self, name: str) -> torch.Tensor:
+        """Upper end of g - floor per entry, shape (size,): the box's hi, for kb capped by kb_limit."""
+        hi = torch.full((self.size(name),), float(self.box[name][1]), dtype=torch.float64)
+        if name == "kb" and self.kb_limit is not None:
+            peak = self.kb_base.maximum(self.kb_horizon).reshape(-1)
+            hi = torch.minimum(hi, torch.tensor(self.kb_limit, dtype=torch.float64) / peak)
+        return hi
+
+    def limits(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lowest, highest) value of each entry of the gain, shape (size,) each, both excluded."""
+        lo = torch.full((self.size(name),), self.floor(name) + float(self.box[name][0]), dtype=torch.float64)
+        return lo, self.floor(name) + self._hi(name)
 
     def size(self, name: str) -> int:
         return self.n if name in _CHANNEL else 1
@@ -160,23 +235,55 @@ class GainSpace:
         """Names of θ's entries, e.g. ['c_1', 'c_2', 'c_3', 'zeta']."""
         return [f"{n}_{i + 1}" if n in _CHANNEL else n for n, s in self.layout() for i in range(s.stop - s.start)]
 
-    def start_value(self, name: str) -> torch.Tensor:
-        """The start value of one gain as a float64 tensor of shape (n,) or ()."""
+    def start_value(self, name: str, gains: Gains | None = None) -> torch.Tensor:
+        """The value of one gain of the start (or of `gains`) as float64, shape (n,) or ().
+
+        For kb: the scale of the gains' bounds against kb_base (1 for the start, and for gains
+        without bounds of their own, which use the scenario's).
+        """
+        g = self.start if gains is None else gains
+        if name == "kb":
+            return self._kb_scale(g)
         if name == "zeta_m":
-            z = self.start.zeta_m
-            return (default_zeta_m(self.start.zeta) if z is None else z).detach().to(torch.float64).reshape(())
-        t = getattr(self.start, name).detach().to(torch.float64)
+            z = g.zeta_m
+            return (default_zeta_m(g.zeta) if z is None else z).detach().to(torch.float64).reshape(())
+        t = getattr(g, name).detach().to(torch.float64)
         return t.expand(self.n).clone() if name in _CHANNEL else t.reshape(())
+
+    def _kb_scale(self, g: Gains) -> torch.Tensor:
+        ones = torch.ones(self.n, dtype=torch.float64)
+        if g.kb is None or g.kb is self.kb_base:
+            return ones
+        base = self.kb_base
+        s = g.kb.offset.detach().to(torch.float64) / base.offset.to(torch.float64)
+        same = (g.kb.terms == base.terms and bool(torch.equal(g.kb.omega, base.omega))
+                and bool(torch.equal(g.kb.phase, base.phase))
+                and bool(torch.allclose(g.kb.amplitude.detach().to(torch.float64),
+                                        s[:, None] * base.amplitude.to(torch.float64), rtol=1e-9, atol=1e-12)))
+        if not same:
+            raise ParamError("these gains' barrier bounds kb are not a per-channel scaling of the kb the space tunes "
+                             "(kb_base); start the tuner from them instead (--start FILE)")
+        return s
+
+    def _kb(self, scale: torch.Tensor) -> BarrierBounds:
+        """kb_base scaled per channel; scale (n,) or (P, n), differentiable."""
+        base = self.kb_base
+        off = scale * base.offset.to(scale.dtype)
+        amp = scale.unsqueeze(-1) * base.amplitude.to(scale.dtype)
+        return BarrierBounds(offset=off, amplitude=amp, omega=base.omega, phase=base.phase)
 
     # ------------------------------------------------------------------ maps
     def to_theta(self, gains: Gains | None = None) -> torch.Tensor:
         """θ (dim,) float64 of given gains (default: the start). Raises ParamError outside the box."""
-        space = self if gains is None else GainSpace(start=gains, n=self.n, tune=self.tune, c_min=self.c_min,
-                                                     box=self.box)
         parts = []
         for name in self.tune:
-            lo, hi = self.box[name]
-            parts.append(_inverse(space.start_value(name), self.floor(name), lo, hi).reshape(-1))
+            lo = self.box[name][0]
+            val = self.start_value(name, gains)
+            lo_v, hi_v = self.limits(name)
+            if bool(((val.reshape(-1) <= lo_v) | (val.reshape(-1) >= hi_v)).any()):
+                raise ParamError(f"{name} = {val.tolist()} lies outside the search box; it cannot be mapped to θ")
+            parts.append(_inverse(val, self.floor(name), lo, self._hi(name) if name in _CHANNEL else
+                                  float(self._hi(name)[0])).reshape(-1))
         return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.float64)
 
     def to_gains(self, theta: torch.Tensor) -> Gains:
@@ -189,11 +296,16 @@ class GainSpace:
         pop = theta.shape[0] if theta.dim() == 2 else None
         kw: dict[str, torch.Tensor | None] = {}
         for name, sl in self.layout():
-            lo, hi = self.box[name]
-            val = _forward(theta[..., sl], self.floor(name), lo, hi)
+            lo = self.box[name][0]
+            val = _forward(theta[..., sl], self.floor(name), lo, self._hi(name).to(theta.dtype))
             kw[name] = val if name in _CHANNEL else val[..., 0]
+        if "kb" in kw:
+            kw["kb"] = self._kb(kw["kb"])
         for name in GAIN_NAMES:
             if name in kw:
+                continue
+            if name == "kb":
+                kw[name] = self.start.kb  # fixed bounds (None: the scenario's)
                 continue
             if name == "zeta_m" and self.start.zeta_m is None:
                 kw[name] = None  # tied to ζ by SPEC §3.5
@@ -212,10 +324,10 @@ class GainSpace:
         """
         cols = []
         for name in self.tune:
-            lo, hi = self.box[name]
+            lo, hi = self.box[name][0], self._hi(name)
             u = torch.rand(count, self.size(name), generator=generator, dtype=torch.float64)
             u = u.clamp(1e-6, 1 - 1e-6)
-            d = torch.exp(math.log(lo) + u * (math.log(hi) - math.log(lo)))
+            d = torch.exp(math.log(lo) + u * (torch.log(hi) - math.log(lo)))
             cols.append(_inverse(self.floor(name) + d, self.floor(name), lo, hi))
         return torch.cat(cols, dim=1) if cols else torch.zeros(count, 0, dtype=torch.float64)
 
@@ -224,7 +336,7 @@ class GainSpace:
         g = self.to_gains(theta.detach())
         out = {}
         for name, sl in self.layout():
-            val = getattr(g, name) if name != "zeta_m" else g.zeta_m
+            val = self._kb_scale(g) if name == "kb" else getattr(g, name)
             vals = val.reshape(-1).tolist()
             for i, v in enumerate(vals):
                 out[f"{name}_{i + 1}" if name in _CHANNEL else name] = float(v)
@@ -242,4 +354,5 @@ def gentle_start(gains: Gains, n: int, c_min: float = 1.5, offset: float = 0.1) 
     if gains.population is not None:
         raise ParamError("gentle_start takes one candidate (no population dimension)")
     c = torch.full((n,), float(c_min) + float(offset), dtype=torch.float64)
-    return Gains(c=c, a=gains.a, gamma=gains.gamma, sigma=gains.sigma, zeta=gains.zeta, zeta_m=gains.zeta_m)
+    return Gains(c=c, a=gains.a, gamma=gains.gamma, sigma=gains.sigma, zeta=gains.zeta, zeta_m=gains.zeta_m,
+                 kb=gains.kb)

@@ -23,7 +23,8 @@ import cfc_torch
 from cfc_torch import Gains, Scenario, ScenarioWarning
 
 from .cost import CostWeights, cost
-from .optimise import TunerSettings, better, check_entries, minibatch_horizon
+from .checks import better, check_entries
+from .settings import TunerSettings, minibatch_horizon
 from .params import GainSpace
 from .seeds import seed_for
 from .verify import VerificationSettings, check_feasible
@@ -115,11 +116,11 @@ def random_search(
                             verification=verification)
     checks, best, best_i = [], None, short[0]
     for i, entry in zip(short, entries, strict=True):
-        checks.append({"index": i, **entry})
+        checks.append({"index": i, **entry.to_dict()})
         if better(entry, best):
             best, best_i = entry, i
     return RandomSearchResult(
-        gains=space.to_gains(thetas[best_i]), passed_check=bool(best["passed"]),
+        gains=space.to_gains(thetas[best_i]), passed_check=bool(best.passed),
         source=f"candidate {best_i + 1} of {candidates}", candidates=rows, checks=checks, paths_each=paths_each,
         budget_path_steps=paths_each * candidates * steps, wall_s=time.perf_counter() - t0,
     )

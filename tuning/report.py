@@ -64,12 +64,19 @@ def gains_table(gains: Mapping[str, Mapping[str, object]]) -> str:
         if v is None:
             return "default"
         if isinstance(v, list):
-            return "[" + ", ".join(_fmt(float(x)) for x in v) + "]"
+            return "[" + ", ".join(show(x) if isinstance(x, list) else _fmt(float(x)) for x in v) + "]"
         return _fmt(float(v))  # type: ignore[arg-type]
 
-    cells = {n: [show(gains[n].get(k)) for k in keys] for n in names}
-    widths = [max(len(n), *(len(c) for c in cells[n])) for n in names]
-    lines = ["gain    " + "  ".join(n.rjust(w) for n, w in zip(names, widths, strict=True))]
-    for i, k in enumerate(keys):
-        lines.append(k.ljust(8) + "  ".join(cells[n][i].rjust(w) for n, w in zip(names, widths, strict=True)))
+    def kb(g: Mapping[str, object], part: str) -> str:
+        table = g.get("kb")
+        return "scenario" if table is None else show(table[part])  # type: ignore[index]
+
+    rows = [(k, [show(gains[n].get(k)) for n in names]) for k in keys]
+    if any(gains[n].get("kb") is not None for n in names):
+        rows += [(f"kb {part}", [kb(gains[n], part) for n in names]) for part in ("offset", "amplitude")]
+    w0 = max(8, *(len(label) + 2 for label, _ in rows))
+    widths = [max(len(n), *(len(r[1][i]) for r in rows)) for i, n in enumerate(names)]
+    lines = ["gain".ljust(w0) + "  ".join(n.rjust(w) for n, w in zip(names, widths, strict=True))]
+    for label, vals in rows:
+        lines.append(label.ljust(w0) + "  ".join(v.rjust(w) for v, w in zip(vals, widths, strict=True)))
     return "\n".join(lines)

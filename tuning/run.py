@@ -30,15 +30,10 @@ from cfc_torch.gains import default_zeta_m
 from . import __version__
 from .cost import CostWeights
 from .io import atomic_write_text, jsonable, load_checkpoint, save_checkpoint, write_csv, write_json
-from .optimise import (
-    FinalOutcome,
-    TunerSettings,
-    TuningInterrupted,
-    choose_start,
-    minibatch_horizon,
-    select_and_verify,
-    tune,
-)
+from .checks import CheckEntry, choose_start
+from .optimise import TuningInterrupted, tune
+from .select import FinalOutcome, select_and_verify
+from .settings import TunerSettings, minibatch_horizon
 from .params import GainSpace
 from .random_search import random_search
 from .report import comparison_table, gains_table
@@ -187,10 +182,11 @@ def run_job(
                                              weights=job.weights, verification=job.verification)
             except KeyboardInterrupt:
                 raise TuningInterrupted(0, str(ckpt_path)) from None
-            choice = {"name": name, "gains": gains_payload(job.start_candidates[name]), "checks": entries}
+            choice = {"name": name, "gains": gains_payload(job.start_candidates[name]),
+                      "checks": {k: e.to_dict() for k, e in entries.items()}}
             ckpt["start_choice"] = choice
             save()
-        start_name, start_check = choice["name"], choice["checks"][choice["name"]]
+        start_name, start_check = choice["name"], CheckEntry.from_dict(choice["checks"][choice["name"]])
         space = dataclasses.replace(job.space, start=job.start_candidates[start_name])
     try:
         result = tune(job.scenario, space, settings=job.settings, weights=job.weights,
@@ -223,7 +219,7 @@ def run_job(
             progress=(lambda d, t: phase_progress("verification", d, t)) if phase_progress else None,
         )
     except KeyboardInterrupt:
-        raise TuningInterrupted(result.state["iteration"], str(ckpt_path)) from None
+        raise TuningInterrupted(result.state.iteration, str(ckpt_path)) from None
 
     # Table: the returned gains first, then the references (the start column only if it differs).
     table_reports = dict(outcome.table)
@@ -249,14 +245,14 @@ def run_job(
                        for name, rep in table_reports.items()},
         "table": table,
         "gains_table": gains_txt,
-        "start": {"gains": gains_payload(space.start), "check": result.state["start_check"], "chosen": start_name,
+        "start": {"gains": gains_payload(space.start), "check": result.state.start_check.to_dict(), "chosen": start_name,
                   "candidates": (ckpt.get("start_choice") or {}).get("checks")},
         "tuning": {"settings": job.settings.to_dict(), "weights": job.weights.to_dict(), "tune": list(job.space.tune),
                    "c_min": job.space.c_min, "box": {k: list(v) for k, v in job.space.box.items()},
-                   "stopped": result.stopped, "iterations_run": result.state["iteration"],
+                   "stopped": result.stopped, "iterations_run": result.state.iteration,
                    "selected_before_verification": result.source, "passed_check": result.passed_check,
-                   "budget_path_steps": result.state["iteration"] * job.settings.paths * steps,
-                   "wall_s": result.state["wall_s"]},
+                   "budget_path_steps": result.state.iteration * job.settings.paths * steps,
+                   "wall_s": result.state.wall_s},
         "verification_settings": dataclasses.asdict(job.verification),
         "random_search": rs_info,
         "history": result.history,

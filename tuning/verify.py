@@ -74,6 +74,8 @@ class VerificationSettings:
         early_stop: stop a candidate once its bound can no longer reach the level.
         allow_infeasible: run on an infeasible scenario (never verified there).
         compile: use simulate's fused path (compile=True).
+        cvar_beta: if set, the report's worst_ratio_cvar is the CVaR at this level β of the
+            per-path worst ratios (the mean of the worst (1 − β) share; the tuner's risk constraint).
     """
 
     paths: int = 3000
@@ -90,8 +92,11 @@ class VerificationSettings:
     early_stop: bool = False
     allow_infeasible: bool = False
     compile: bool = False
+    cvar_beta: float | None = None
 
     def __post_init__(self) -> None:
+        if self.cvar_beta is not None and not (0.0 < self.cvar_beta < 1.0):
+            raise ValueError(f"VerificationSettings.cvar_beta = {self.cvar_beta!r}; give a level in (0, 1) or None")
         for name in ("paths", "batch", "looks"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
@@ -135,6 +140,7 @@ class VerificationReport:
             channels of |x_i|/kc_i and |ξ_i|/kb_i): an extrapolated P(violation) that the tuner
             uses to select candidates; not part of the claim. None with fewer than 100 paths.
         worst_ratios: the 10 largest per-path worst ratios, largest first.
+        worst_ratio_cvar: the CVaR of the per-path worst ratios at settings.cvar_beta (else None).
     """
 
     verified: bool
@@ -162,6 +168,7 @@ class VerificationReport:
     engine: str = ""
     tail_probability: float | None = None
     worst_ratios: list[float] = field(default_factory=list)
+    worst_ratio_cvar: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -231,6 +238,12 @@ class _Accumulator:
             return []
         w = torch.cat(self.worst)
         return torch.topk(w, min(count, w.numel())).values.tolist()
+
+    def cvar(self, beta: float | None) -> float | None:
+        """Mean of the worst ceil((1 − beta) n) per-path worst ratios (None without beta or paths)."""
+        if beta is None or not self.worst:
+            return None
+        return float(torch.tensor(self.top(math.ceil((1.0 - beta) * self.paths))).mean())
 
     def tail(self) -> float | None:
         """cfc_torch.tail_exceedance of the worst ratios (None with fewer than 100 paths)."""
@@ -329,7 +342,8 @@ def verify_population(
         m = min(s.batch, s.paths - j * s.batch)
         if not active:
             break
-        pop = Gains.stack([candidates[i] for i in active]) if len(active) > 1 else candidates[active[0]]
+        pop = (Gains.stack([candidates[i] for i in active], kb_default=scenario.kb) if len(active) > 1
+               else candidates[active[0]])
         with torch.no_grad(), warnings.catch_warnings():
             # The infeasibility (if overridden) is reported once, in the report's warnings.
             warnings.simplefilter("ignore", ScenarioWarning)
@@ -361,6 +375,7 @@ def verify_population(
             metrics=a.metrics(), bridge_expected_extra=a.bridge, seeds=list(seeds_used[: math.ceil(a.paths / s.batch)]),
             batch=s.batch, t_final=float(t_final), dt=float(dt), dtype=s.dtype, role=s.role, early_stopped=stopped[i],
             warnings=list(reasons), wall_s=wall, engine=engine, tail_probability=a.tail(), worst_ratios=a.top(10),
+            worst_ratio_cvar=a.cvar(s.cvar_beta),
         ))
     return out
 

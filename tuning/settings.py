@@ -1,0 +1,257 @@
+"""Settings of the tuning loop (TunerSettings, RiskConstraint) and the pure schedules derived from them."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from cfc_torch import Scenario
+
+from .params import GAIN_NAMES
+
+__all__ = ["RiskConstraint", "TunerSettings", "learning_rate", "minibatch_horizon"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class RiskConstraint:
+    """Safety as a constraint: minimise tracking + effort s.t. CVaR_β(ρ) <= ρ̄ (an augmented Lagrangian).
+
+    ρ is a path's worst constraint ratio, max_i max_t (|x_i|/kc_i, |ξ_i|/kb_i) (>= 1: the path
+    violates). CVaR_β(ρ) is the mean of the worst (1 − β) share of the paths' ρ
+    (tuning.cost.worst_ratio_cvar): a smooth, tail-focused measure with a gradient on every
+    minibatch, where the chance P(ρ >= 1) itself (~1e-4) has none. The minibatch loss adds
+    ψ(g, λ) = (max(0, λ + μ g)² − λ²) / (2μ) with g = CVaR_β(ρ) − ρ̄ to the tracking cost.
+    The checks drive the outer loop: after each check (3,000 full-horizon paths) the multiplier
+    moves by λ <- max(0, λ + μ g_check) with g_check the check batch's CVaR_β minus ρ̄, and a
+    check whose estimated violation probability misses the level lowers ρ̄ by target_step (not
+    below target_floor) and multiplies μ by penalty_growth (up to penalty_cap): the chance
+    constraint, which only full-horizon checks can see, sets how tight the smooth one must be.
+
+    Attributes:
+        beta: CVaR level β in (0, 1): the worst (1 − β) share of the minibatch paths.
+        target: ρ̄ at the start, in (0, 1].
+        target_step, target_floor: how a failed check tightens ρ̄.
+        penalty: μ at the start (cost units per unit of ratio).
+        penalty_growth, penalty_cap: μ's growth on a failed check, and its cap (times `penalty`).
+        multiplier: λ at the start (>= 0).
+    """
+
+    beta: float = 0.9
+    target: float = 0.85
+    target_step: float = 0.03
+    target_floor: float = 0.5
+    penalty: float = 1.0
+    penalty_growth: float = 2.0
+    penalty_cap: float = 64.0
+    multiplier: float = 0.0
+
+    def __post_init__(self) -> None:
+        checks = (("beta", 0.0 < self.beta < 1.0, "a level in (0, 1), e.g. 0.9"),
+                  ("target", 0.0 < self.target <= 1.0, "a ratio in (0, 1], e.g. 0.85"),
+                  ("target_step", 0.0 <= self.target_step < 1.0, "a step in [0, 1)"),
+                  ("target_floor", 0.0 < self.target_floor <= self.target, "a ratio in (0, target]"),
+                  ("penalty", 0.0 < self.penalty < math.inf, "a weight > 0, e.g. 1"),
+                  ("penalty_growth", 1.0 <= self.penalty_growth < math.inf, "a factor >= 1"),
+                  ("penalty_cap", 1.0 <= self.penalty_cap < math.inf, "a factor >= 1"),
+                  ("multiplier", 0.0 <= self.multiplier < math.inf, "a multiplier >= 0"))
+        for name, ok, fix in checks:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok:
+                raise ValueError(f"RiskConstraint.{name} = {v!r}; give {fix}")
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+_OPTIMISERS = ("adam", "sgd")
+_SCHEDULES = ("constant", "cosine")
+_NOISE = ("fresh", "fixed")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TunerSettings:
+    """Settings of the tuning loop.
+
+    Attributes:
+        iterations: optimiser steps.
+        paths: Monte Carlo paths per minibatch.
+        horizon, dt: of the minibatch simulations (default 10 s, capped at the scenario's
+            horizon; None: the scenario's). Shorter horizons are much cheaper, but violations
+            can start late (SPEC §7): the checks and the final verification always use the
+            verification horizon (30 s for the presets).
+        dtype: "float32" (default for minibatches: the cost's gradient agrees with float64 to
+            ~1e-4, at half the memory; on the 2-core CPU the two cost about the same time,
+            docs/performance.md) or "float64".
+        optimizer: "adam" (default) or "sgd" (with momentum 0.9).
+        lr, lr_schedule, lr_final, warmup: learning rate in θ units (log-gain: 0.1 changes a
+            gain by ~10% per step); "cosine" decays from lr to lr·lr_final over the iterations
+            after a linear warm-up of ``warmup`` iterations; "constant" keeps lr.
+        grad_clip: clip every entry of the gradient to ±grad_clip (None: no clipping). Entry-wise,
+            not by the 2-norm: on example 2 single entries spiked to 1e12 on paths that cross a
+            barrier, and norm clipping then shrank every other entry's step to nothing.
+        noise: "fresh" (a new minibatch seed every iteration) or "fixed" (the same paths every
+            iteration: a deterministic sample-average problem).
+        grad_checkpoint: steps per activation-checkpoint segment (memory O(steps/segment) at ~2x
+            time); None picks 500 when steps x paths exceeds 1.5e6 (eagerly ~4 KiB of activations
+            per path-step were measured, so ~6 GiB).
+        check_every: check the current gains every this many iterations (0: only the start and
+            the last iterate).
+        check_paths: paths of the check batch (full verification horizon). 3,000 by default: a
+            candidate must pass it with no violation (500 let candidates with p ~ 2e-3 through;
+            1,000 let p ~ 3e-4 through, which then failed the 3,000-path verification).
+        check_tail_level: a check passes when the estimated violation probability of its
+            paths (cfc_torch.tail_exceedance of the per-path worst ratios, violating paths
+            included) is <= this (default 1e-4); None: when no check path violates. Checks
+            under 100 paths have no estimate and use the count. Why not the count alone: on
+            example 1 violations are rare tail events, and some are common to nearly every gain set
+            measured (check path 707 of seed 100,002 violates for 47 of the 48 sets of a grid over
+            c_1 in [1.6, 3], c_2 in [1.6, 6], ζ in [7, 20]), so "no violating check path" can be
+            out of reach while the probability is still well below the verification level.
+        patience: stop when the smoothed cost (EMA, weight 0.2) has not improved by 0.1% for
+            this many iterations (None: never).
+        seed: the run seed (tuning.seeds: tune, check and verify noise are disjoint).
+        allow_infeasible: tune even if a bound is <= 0 on the horizon.
+        compile: run simulate's fused path (compile=True; it falls back to eager where no
+            compiler works, saying so in Result.engine).
+        zeroth_order, fd_step: gains whose gradient is replaced by central differences of the
+            minibatch cost on the same noise (common random numbers), step fd_step in θ.
+            Default ζ and ζ_m: autodiff ignores how the filter's sign() switching instants move
+            (NUMERICS.md), and for ζ that bias flips the sign. Measured on example 1, 128 paths
+            of 3 s: at the paper's gains autodiff dJ/dθ_ζ = +13.2 against CRN differences of
+            -1.0 .. +1.4 (h = 0.2 .. 0.01); at a partly tuned point (c_1 = 3.4, ζ = 9.4) +2.4
+            against -7.5 .. -8.8, so pure autodiff walked ζ down into unsafe gains. For c_1
+            the two agree in sign (6.8 against 10.4). Cost: 2 forward passes (no graph) per
+            entry, run as one population.
+        margin_step, margin_floor, penalty_growth, penalty_cap: the safety margin adapts to the
+            checks (a penalty method driven by the full-horizon checks). Every check that sees a
+            violating path lowers the onset q0 of the margin terms by margin_step (not below
+            margin_floor) and multiplies the weights of the margin terms (barrier and peak) by
+            penalty_growth (up to penalty_cap times CostWeights'), so the optimiser keeps more
+            distance from the bounds than the minibatch alone asks for. Violations are rare tail
+            events (on example 1 the median path peak is ~0.55 of kc_3 where 1 path in 1,000
+            crosses it) that 256 short paths cannot see, and lowering q0 alone was measured too
+            weak (the cost at the bound stays 1 per channel): c_1 stalled at 2.5 with 2-3
+            violations per 1,000 checked paths. margin_step = 0 and penalty_growth = 1 turn it off.
+        backtrack: after a failed check, when some earlier iterate passed, go back to the best
+            passing iterate, restart the optimiser's moments and multiply the learning rate by
+            this (a trust-region habit; None: keep going from the failed iterate). Measured on
+            example 1 without it: after the iterate passed at c_1 = 1.89, ζ = 9.4 the minibatch
+            cost kept pulling c_1 up (2.07 ... 2.52) for 20 iterations with 3-11 violating check
+            paths each, while the penalty weights grew 64-fold: those checks were spent away
+            from the frontier.
+        risk: None (default): the cost's margin terms carry safety (tuning.cost, with the
+            margin adaptation above). A RiskConstraint: minimise tracking and effort subject to a
+            smooth tail constraint on the per-path worst constraint ratio, by an augmented
+            Lagrangian whose multiplier and target are driven by the checks (RiskConstraint).
+    """
+
+    iterations: int = 40
+    paths: int = 256
+    horizon: float | None = 10.0
+    dt: float | None = None
+    dtype: str = "float32"
+    optimizer: str = "adam"
+    lr: float = 0.1
+    lr_schedule: str = "cosine"
+    lr_final: float = 0.3
+    warmup: int = 0
+    grad_clip: float | None = 1.0
+    noise: str = "fresh"
+    grad_checkpoint: int | None = None
+    check_every: int = 5
+    check_paths: int = 3000
+    check_tail_level: float | None = 1e-4
+    patience: int | None = 20
+    seed: int = 0
+    allow_infeasible: bool = False
+    compile: bool = False
+    zeroth_order: tuple[str, ...] = ("zeta", "zeta_m")
+    fd_step: float = 0.05
+    margin_step: float = 0.05
+    margin_floor: float = 0.6
+    penalty_growth: float = 2.0
+    penalty_cap: float = 64.0
+    backtrack: float | None = 0.5
+    risk: RiskConstraint | None = None
+
+    def __post_init__(self) -> None:
+        if self.risk is not None and not isinstance(self.risk, RiskConstraint):
+            if isinstance(self.risk, dict):
+                object.__setattr__(self, "risk", RiskConstraint(**self.risk))
+            else:
+                raise ValueError(f"TunerSettings.risk = {self.risk!r}; give a RiskConstraint (or None for the "
+                                 "margin-penalty objective alone)")
+        def pos_int(name: str, allow_zero: bool = False) -> None:
+            v = getattr(self, name)
+            ok = isinstance(v, int) and not isinstance(v, bool) and (v >= 0 if allow_zero else v >= 1)
+            if not ok:
+                raise ValueError(f"TunerSettings.{name} = {v!r}; give an int >= {0 if allow_zero else 1}")
+
+        pos_int("iterations", allow_zero=True)
+        pos_int("paths")
+        pos_int("check_paths")
+        pos_int("check_every", allow_zero=True)
+        pos_int("warmup", allow_zero=True)
+        pos_int("seed", allow_zero=True)
+        for name in ("horizon", "dt"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"TunerSettings.{name} = {v!r}; give seconds > 0 (or None for the scenario's)")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"TunerSettings.lr = {self.lr!r}; give a learning rate > 0, e.g. 0.05")
+        if not (0 < self.lr_final <= 1):
+            raise ValueError(f"TunerSettings.lr_final = {self.lr_final!r}; give a fraction in (0, 1]")
+        if self.grad_clip is not None and not (self.grad_clip > 0):
+            raise ValueError(f"TunerSettings.grad_clip = {self.grad_clip!r}; give a norm > 0 or None")
+        for name, allowed in (("dtype", ("float32", "float64")), ("optimizer", _OPTIMISERS),
+                              ("lr_schedule", _SCHEDULES), ("noise", _NOISE)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"TunerSettings.{name} = {getattr(self, name)!r}; choose one of {', '.join(allowed)}")
+        if self.grad_checkpoint is not None:
+            pos_int("grad_checkpoint")
+        zo = (self.zeroth_order,) if isinstance(self.zeroth_order, str) else tuple(self.zeroth_order)
+        bad = [n for n in zo if n not in GAIN_NAMES]
+        if bad:
+            raise ValueError(f"TunerSettings.zeroth_order = {self.zeroth_order!r}: unknown gain(s) {bad}; "
+                             f"choose from {', '.join(GAIN_NAMES)} (or none)")
+        object.__setattr__(self, "zeroth_order", zo)
+        if not (1.0 <= self.penalty_growth and 1.0 <= self.penalty_cap < math.inf):
+            raise ValueError(f"TunerSettings.penalty_growth = {self.penalty_growth!r}, penalty_cap = "
+                             f"{self.penalty_cap!r}; give factors >= 1 (1: no growth)")
+        if not (0.0 <= self.margin_step < 1.0 and 0.0 <= self.margin_floor < 1.0):
+            raise ValueError(f"TunerSettings.margin_step = {self.margin_step!r}, margin_floor = {self.margin_floor!r}; "
+                             "give fractions in [0, 1)")
+        if not (isinstance(self.fd_step, (int, float)) and 0 < self.fd_step < 1):
+            raise ValueError(f"TunerSettings.fd_step = {self.fd_step!r}; give a step in θ (log-gain) units in (0, 1)")
+        if self.patience is not None:
+            pos_int("patience")
+        if self.backtrack is not None and not (0.0 < self.backtrack <= 1.0):
+            raise ValueError(f"TunerSettings.backtrack = {self.backtrack!r}; give a learning-rate factor in (0, 1], "
+                             "e.g. 0.5, or None to keep going from a failed iterate")
+        if self.check_tail_level is not None and not (0.0 < self.check_tail_level < 1.0):
+            raise ValueError(f"TunerSettings.check_tail_level = {self.check_tail_level!r}; give a probability in "
+                             "(0, 1), e.g. 1e-4, or None to select on the violation count alone")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def minibatch_horizon(scenario: Scenario, settings: TunerSettings) -> tuple[float, float]:
+    """(horizon, dt) of the minibatches: settings.horizon capped at the scenario's horizon."""
+    horizon = scenario.t_final if settings.horizon is None else min(settings.horizon, scenario.t_final)
+    return horizon, scenario.dt if settings.dt is None else settings.dt
+
+
+def learning_rate(settings: TunerSettings, iteration: int) -> float:
+    """The scheduled learning rate at an iteration (a pure function: resumes are exact)."""
+    s = settings
+    if s.warmup and iteration < s.warmup:
+        return s.lr * (iteration + 1) / s.warmup
+    if s.lr_schedule == "constant":
+        return s.lr
+    span = max(1, s.iterations - s.warmup - 1)
+    frac = min(1.0, (iteration - s.warmup) / span)
+    return s.lr * (s.lr_final + (1.0 - s.lr_final) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
