@@ -44,10 +44,10 @@ def test_compare_gains_example(tmp_path, capsys):
 def test_frontier_example(tmp_path, capsys):
     mod = _load("frontier")
     out = tmp_path / "rows.json"
-    assert mod.main(["--c1", "1.6,5.7", "--zeta", "20", "--paths", "120", "--batch", "60", "--horizon", "3",
-                     "--no-compile", "--json", str(out)]) == 0
+    assert mod.main(["--c1", "1.6,5.7", "--zeta", "20", "--kb2", "1", "--paths", "120", "--batch", "60",
+                     "--horizon", "3", "--no-compile", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())
-    assert [(r["c1"], r["zeta"]) for r in rows] == [(1.6, 20.0), (5.7, 20.0)]
+    assert [(r["c1"], r["zeta"], r["kb2_scale"]) for r in rows] == [(1.6, 20.0, 1.0), (5.7, 20.0, 1.0)]
     # the paper's c = 5.7 breaks kc_3 within 3 s on many paths; c_1 = 1.6 on none of these
     assert rows[1]["violations"] > rows[0]["violations"] == 0
     assert rows[0]["tail_probability"] is not None and "rms_e_late" in capsys.readouterr().out
