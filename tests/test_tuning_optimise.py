@@ -187,3 +187,36 @@ def test_a_failed_check_backtracks_to_the_best_passing_iterate(ex1):
     assert off.history[0]["c_1"] == pytest.approx(h[0]["c_1"])
     start_c = float(SAFE.c[0])
     assert abs(h[1]["c_1"] - start_c) < abs(off.history[1]["c_1"] - start_c)
+
+
+def test_risk_constraint_moves_its_multiplier_and_target_with_the_checks(ex1):
+    # From gains that break kc_3, every check fails: the target ρ̄ tightens by target_step, μ
+    # doubles, and λ moves by μ (CVaR_check - ρ̄) with the check batch's CVaR of the worst ratio.
+    from tuning.settings import RiskConstraint
+
+    risk = RiskConstraint(beta=0.75, target=0.9, target_step=0.1, target_floor=0.75, penalty=2.0)
+    space = GainSpace(start=HOT, n=3, tune="c")
+    s = _settings(iterations=2, horizon=0.3, check_every=1, zeroth_order=(), risk=risk)
+    res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.3, batch=4))
+    h = res.history
+    assert [r["check_passed"] for r in h] == [False, False]
+    assert [r["risk_target"] for r in h] == pytest.approx([0.9, 0.8])  # the value the iteration used
+    assert [r["risk_penalty"] for r in h] == [2.0, 4.0]
+    lam = 0.0
+    for r in h:
+        assert r["risk_multiplier"] == pytest.approx(lam)
+        lam = max(0.0, lam + r["risk_penalty"] * (r["check_cvar"] - r["risk_target"]))
+    assert res.state.risk.multiplier == pytest.approx(lam) and lam > 0
+    assert res.state.risk.target == pytest.approx(0.75)  # floored
+    assert "risk" in h[0] and "barrier" in h[0]  # the loss: tracking + ψ, no margin terms
+    assert h[0]["barrier"] == 0 and h[0]["peak"] == 0
+
+
+def test_risk_constraint_is_validated():
+    from tuning.settings import RiskConstraint
+
+    with pytest.raises(ValueError, match="beta"):
+        RiskConstraint(beta=1.0)
+    with pytest.raises(ValueError, match="target_floor"):
+        RiskConstraint(target=0.8, target_floor=0.9)
+    assert TunerSettings(risk={"beta": 0.8}).risk == RiskConstraint(beta=0.8)
