@@ -120,13 +120,79 @@ def test_readme_main_command_is_what_main_sh_runs_and_what_made_the_shipped_resu
     assert shipped["command"].startswith(cmd + " --out ")
 
 
-def test_readme_links_resolve():
-    # Links into the repository point at files that exist, except the docs written on other branches.
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation dropped, spaces as hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def _anchors(md: Path) -> set[str]:
+    text = re.sub(r"```.*?```", "", md.read_text(encoding="utf-8"), flags=re.S)
+    return {_anchor(h) for h in re.findall(r"^#+ (.+)$", text, flags=re.M)}
+
+
+def test_links_of_readme_and_docs_resolve():
+    # Links into the repository point at files (and headings) that exist, except the docs
+    # written on other branches.
     pending = {"docs/paper_comparison.md", "docs/sensitivity.md", "docs/scaling.md", "docs/tuners.md"}
-    text = README.read_text(encoding="utf-8")
-    targets = {t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", text) if "://" not in t}
-    missing = sorted(t for t in targets if t and not (ROOT / t).exists() and t not in pending)
-    assert not missing, f"README links to missing files: {missing}"
+    assert _anchor("The sampled loop's stability edge") == "the-sampled-loops-stability-edge"
+    bad = []
+    for md in [README, ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        text = re.sub(r"```.*?```", "", md.read_text(encoding="utf-8"), flags=re.S)
+        for link in re.findall(r"\]\(([^)\s]+)\)", text):
+            if "://" in link:
+                continue
+            path, _, frag = link.partition("#")
+            target = (md.parent / path).resolve() if path else md
+            rel = target.relative_to(ROOT).as_posix() if target.is_relative_to(ROOT) else str(target)
+            if rel in pending:
+                continue
+            if not target.exists():
+                bad.append(f"{md.name}: {link} (no such file)")
+            elif frag and target.suffix == ".md" and frag not in _anchors(target):
+                bad.append(f"{md.name}: {link} (no such heading)")
+    assert not bad, "broken links: " + "; ".join(bad)
+
+
+def _parsers():
+    from tuning.cli import _tune_parser, _verify_parser
+
+    return {"cfc-tune": _tune_parser(), "cfc-verify": _verify_parser()}
+
+
+def test_cli_doc_lists_every_flag_with_its_help():
+    # docs/cli.md is written from the parsers; a flag added or reworded there must reach the doc.
+    import argparse
+
+    doc = (ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
+    flat = re.sub(r"\s+", "", doc)
+    missing = []
+    for name, parser in _parsers().items():
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            for opt in action.option_strings or [action.dest]:
+                if f"`{opt}" not in doc and f", {opt}`" not in doc:
+                    missing.append(f"{name} {opt}")
+            if action.help and re.sub(r"\s+", "", action.help) not in flat:
+                missing.append(f"{name} {action.option_strings or action.dest}: help text {action.help!r}")
+    assert not missing, "docs/cli.md lacks: " + "; ".join(missing)
+
+
+def test_cli_doc_toml_example_parses():
+    # The TOML example of docs/cli.md is a valid config (its plant file is examples/custom_plant.py).
+    import sys
+
+    from tuning.config import parse_config
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:
+        import tomli as tomllib
+    doc = (ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
+    (example,) = re.findall(r"```toml\n(.*?)```", doc, flags=re.S)
+    cfg = parse_config(tomllib.loads(example), where="docs/cli.md", base=ROOT / "examples")
+    assert cfg.scenario.n == 2 and cfg.tune == ["c", "a", "zeta", "kb"] and cfg.random_search == 50
+    assert cfg.tuner["risk"].target == 0.8
 
 
 if __name__ == "__main__":
