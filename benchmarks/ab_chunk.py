@@ -4,8 +4,8 @@
 
 Paper example 1, f64, the engine's pure step (cfc_torch._engine._make_pure) compiled as it is
 and unrolled K times in one graph; the two loops alternate over the same 2,000 steps of noise
-and must end in the same state. Prints compile time and M path-steps/s of each. (Session 6:
-K = 2 gave 4-13 %, not worth a second compiled graph per shape; see the README.)
+and must end in the same state. Prints compile time and M path-steps/s of each. (Measured at
+4,096 paths: K = 2 gives 4-13 %, not worth a second compiled graph per forward shape; CHANGELOG.md.)
 """
 
 from __future__ import annotations

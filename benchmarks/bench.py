@@ -1,4 +1,4 @@
-"""Speed and memory of the closed loop, side by side against baselines (issue 4).
+"""Speed and memory of the closed loop, side by side against baselines (docs/performance.md).
 
     python benchmarks/bench.py                 # full CPU run (~15-25 min on 2 cores)
     python benchmarks/bench.py --quick         # smaller sizes, a few minutes

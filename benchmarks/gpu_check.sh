@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 4's GPU checks, for a machine with a CUDA GPU and a CUDA build of torch: the CUDA test
+# The GPU checks, for a machine with a CUDA GPU and a CUDA build of torch: the CUDA test
 # of the noise stream (drawn on the device, simulate there), then the GPU forward rows
 # (bench.py --only gpu: 10^4 to 10^6 paths, noise drawn on the GPU, one CPU-noise row).
 # Writes ${OUT:-benchmarks/results}/gpu-<host>.json. A few minutes: four shapes to compile.

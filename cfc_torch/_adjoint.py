@@ -63,11 +63,12 @@ def _row_blocks(tensors, steps: int, reverse: bool = False):
     """Yield the tuple (tensors[0][k], tensors[1][k], ...) for k = 0..steps-1 (or back).
 
     The row views are made by one unbind per block of ROW_BLOCK steps (indexing each row in the
-    loop costs ~1 us a row) and only one block's views are alive at a time. With a whole
-    rollout's views alive (4 x 30,000 tensors) the same compiled VJP call measured slower
-    (256 paths, f64: ~155 -> 220-280 us with 30,000 live views of another tensor; Python's GC
-    disabled did not help, the cause is not pinned down). Whole 30 s gradients, 256 paths, f64,
-    alternating with the all-views loop (benchmarks/compare_commits.sh): median 10.73 -> 9.36 s.
+    loop costs ~1 us a row) and only one block's views are alive at a time: with a whole
+    rollout's views alive (4 x 30,000 tensors) the same compiled VJP call is slower (measured,
+    256 paths, f64: ~155 us, 220-280 us with 30,000 live views of another tensor; disabling
+    Python's GC does not help, and the cause is not pinned down). Whole 30 s gradients, 256
+    paths, f64: median 10.73 s with every view made up front, 9.36 s in blocks
+    (benchmarks/compare_commits.sh).
     """
     starts = range(0, steps, ROW_BLOCK)
     for k0 in (reversed(starts) if reverse else starts):

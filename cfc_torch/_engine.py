@@ -1,6 +1,6 @@
 """Step engines: the same `step`, run eagerly or fused by torch.compile.
 
-The fast path (issue 4) compiles pure functions of a few packed tensors, with no autograd
+The fast path compiles pure functions of a few packed tensors, with no autograd
 graph:
 - `forward(S, Bm, sig, eps, G)` -> next (S, Bm), where S (D, P, M) packs every float field
   of the loop state channels-first, Bm (2, P, M) the failed/violated flags and G (5n+2+n·K, P, 1)
@@ -181,7 +181,7 @@ def vjp_options(cpp_wrapper: bool) -> dict:
 
     - realize_reads_threshold=1 (default 4): keep every intermediate read more than once in a
       buffer instead of recomputing it in each consumer loop. The step's backward reads its
-      forward values many times; recomputation made the VJP ~7x the forward's arithmetic.
+      forward values many times; recomputation makes the VJP ~7x the forward's arithmetic.
       Measured, 2-core CPU, f64: VJP 342 -> 233 us at 256 paths, 4342 -> 2116 us at 4,096. The
       forward is a little slower with it (115 -> 123 us), so only the VJP gets it.
     - max_fusion_size=16 (default 64): smaller loops. The one big loop body spilled its
@@ -191,8 +191,8 @@ def vjp_options(cpp_wrapper: bool) -> dict:
       at 4,096 (1,308 -> 1,296). With the Python wrapper it is 2.4x slower (each buffer
       becomes a Python call), so that fallback gets max_fusion_size alone (291 -> 260).
 
-    The last two were measured in one process against the other variant
-    (`python benchmarks/ab_step.py`; 2-core CPU, 1 thread, f64, VJP median us/step). Both:
+    The last two figures come from `python benchmarks/ab_step.py` (both variants compiled in one
+    process and timed alternately; 2-core CPU, 1 thread, f64, VJP median us/step). Both:
     219 -> 148 at 256 paths, 1,929 -> 1,315 at 4,096; f32 about equal (134 -> 136 at 256,
     1,161 -> 1,123 at 4,096). Bit-identical results. The forward (one loop already) gains from
     neither: 795 -> 804 us at 4,096 paths with max_fusion_size, 83 -> 82 at 256 with memory

@@ -40,8 +40,8 @@ class NoiseStream:
     block under its index. The draw (~50 million normals a second on one core here, not
     parallel) then overlaps the simulation instead of stalling it, where a core is free: 4,096
     paths, f64, one intra-op thread, 6,000 steps, median 4.43 -> 4.63 M path-steps/s (noise
-    given: 4.54; README "Noise"). Where the interpreter is shutting down (no new threads), the
-    caller draws.
+    given: 4.54; benchmarks/ab_noise.py, docs/performance.md). Where the interpreter is
+    shutting down (no new threads), the caller draws.
     """
 
     def __init__(self, paths: int, r: int, seed: int, *, dtype: torch.dtype, device: torch.device | str,

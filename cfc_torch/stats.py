@@ -78,8 +78,8 @@ def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: fl
 
     and the empirical fraction of ratios >= level when more than k of them are. A few ratios
     beyond the bound enter the mean excess like any other, so candidates that each show one
-    violating path are still ranked by the rest of their tail. The default k = n/25 was picked
-    on example 1 (8 gain sets, 3,000 paths of 30 s each, seeds outside every tuning role):
+    violating path are still ranked by the rest of their tail. The default k = n/25 comes from
+    example 1 (8 gain sets, 3,000 paths of 30 s each, seeds outside every tuning role):
     with k = n/100 the estimates of one gain set on three batches of 1,000 paths spread over
     up to 6 decades (the top few paths are rare excursions, not an exponential tail); with
     n/25 within about one decade. Sets that violated on 1 and 3 of the 3,000 paths had

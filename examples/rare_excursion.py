@@ -1,4 +1,4 @@
-"""One noise path of example 1 that breaks kc_3 for nearly every gain set we tried.
+"""One noise path of example 1 that breaks kc_3 for nearly every gain set of a wide grid.
 
     python examples/rare_excursion.py                 # path 707 of noise seed 100,002, 48 gain sets, 30 s (~1 min)
     python examples/rare_excursion.py --seed 100000 --path 26

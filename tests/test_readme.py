@@ -19,7 +19,7 @@ COLUMNS = ("tuned", "paper", "random search", "start")
 
 
 def python_blocks(text: str) -> list[str]:
-    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    return re.findall(r"```python\n(.*?)```", text, flags=re.DOTALL)
 
 
 def _bound(p: float) -> str:
@@ -77,11 +77,11 @@ def test_readme_library_example_runs():
     assert len(blocks) == 1, "the README has one library example; tests shrink its sizes below"
     code = blocks[0]
     lines = code.rstrip("\n").splitlines()
-    assert len(lines) <= EXAMPLE_MAX_LINES, f"the README's example is {len(lines)} lines; keep it <= {EXAMPLE_MAX_LINES}"
+    assert len(lines) <= EXAMPLE_MAX_LINES, f"the README's example has {len(lines)} lines; keep <= {EXAMPLE_MAX_LINES}"
     assert "n_paths=256" in code and "t_final=10.0" in code  # the sizes we shrink below
     code = code.replace("n_paths=256", "n_paths=8").replace("t_final=10.0", "t_final=0.5")
     ns: dict = {}
-    exec(compile(code, str(README), "exec"), ns)
+    exec(compile(code, str(README), "exec"), ns)  # noqa: S102 - the README example is the code under test
     m = ns["res"].metrics()
     assert m["paths"] == 8 and m["failed_fraction"] == 0.0
     assert 0.0 < m["rms_e"] < 0.5
@@ -102,7 +102,8 @@ def test_headline_table_renders_every_column_from_its_own_report():
     shipped["comparison"]["paper"]["verification"]["violations"] = 7
     shipped["comparison"]["start"]["verification"]["metrics"]["rms_u"] = 123.45
     shipped["comparison"]["tuned"]["verification"]["verified"] = False
-    rows = {ln.split(" | ")[0]: ln.split(" | ")[1:] for ln in headline_table(shipped).splitlines() if ln.startswith("| ")}
+    lines = [ln for ln in headline_table(shipped).splitlines() if ln.startswith("| ")]
+    rows = {ln.split(" | ")[0]: ln.split(" | ")[1:] for ln in lines}
     assert rows["| violating paths"][1].startswith("7 / ")
     assert rows["| rms u"][3] == "123.5 |"
     assert rows["| verified (bound ≤ 0.001)"][0] == "no"
@@ -126,8 +127,8 @@ def _anchor(heading: str) -> str:
 
 
 def _anchors(md: Path) -> set[str]:
-    text = re.sub(r"```.*?```", "", md.read_text(encoding="utf-8"), flags=re.S)
-    return {_anchor(h) for h in re.findall(r"^#+ (.+)$", text, flags=re.M)}
+    text = re.sub(r"```.*?```", "", md.read_text(encoding="utf-8"), flags=re.DOTALL)
+    return {_anchor(h) for h in re.findall(r"^#+ (.+)$", text, flags=re.MULTILINE)}
 
 
 def test_links_of_readme_and_docs_resolve():
@@ -137,7 +138,7 @@ def test_links_of_readme_and_docs_resolve():
     assert _anchor("The sampled loop's stability edge") == "the-sampled-loops-stability-edge"
     bad = []
     for md in [README, ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").glob("*.md"))]:
-        text = re.sub(r"```.*?```", "", md.read_text(encoding="utf-8"), flags=re.S)
+        text = re.sub(r"```.*?```", "", md.read_text(encoding="utf-8"), flags=re.DOTALL)
         for link in re.findall(r"\]\(([^)\s]+)\)", text):
             if "://" in link:
                 continue
@@ -189,7 +190,7 @@ def test_cli_doc_toml_example_parses():
     else:
         import tomli as tomllib
     doc = (ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
-    (example,) = re.findall(r"```toml\n(.*?)```", doc, flags=re.S)
+    (example,) = re.findall(r"```toml\n(.*?)```", doc, flags=re.DOTALL)
     cfg = parse_config(tomllib.loads(example), where="docs/cli.md", base=ROOT / "examples")
     assert cfg.scenario.n == 2 and cfg.tune == ["c", "a", "zeta", "kb"] and cfg.random_search == 50
     assert cfg.tuner["risk"].target == 0.8

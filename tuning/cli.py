@@ -169,7 +169,7 @@ def _allow_recompiles(enabled: bool) -> None:
     A run simulates several shapes (minibatch, finite-difference population, check batch,
     verification population, baseline groups); cfc_torch's compiled step is specialised per
     shape and hits dynamo's default limit of 8 recompiles, after which new shapes run without
-    the fused kernels (measured: a minibatch iteration went from ~15 s to ~35 s). Raising the
+    the fused kernels (measured: a minibatch iteration then takes ~35 s instead of ~15 s). Raising the
     limit is process-global, so only the command line does it, not the library.
     """
     if not enabled:

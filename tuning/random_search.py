@@ -75,7 +75,7 @@ def random_search(
     """Random search with the tuner's box, budget, cost, check batch and seeds.
 
     Args:
-        candidates: how many draws (the issue's baseline: 100).
+        candidates: how many draws (the main job's baseline: 100).
         settings: the tuner's settings (horizon, dt, dtype, paths, iterations -> budget; seed;
             check_paths and check_every -> how many candidates are checked).
         group: candidates per simulate call (a population on common noise).

@@ -81,8 +81,9 @@ class TunerSettings:
             can start late (SPEC §7): the checks and the final verification always use the
             verification horizon (30 s for the presets).
         dtype: "float32" (default for minibatches: the cost's gradient agrees with float64 to
-            ~1e-4, at half the memory; on the 2-core CPU the two cost about the same time,
-            docs/performance.md) or "float64".
+            ~1e-4, at about half the memory and 0.75x the time of a float64 gradient: 7.0 s
+            against 9.3 s for 256 paths of 30 s on the 2-core CPU, docs/performance.md) or
+            "float64".
         optimizer: "adam" (default) or "sgd" (with momentum 0.9).
         lr, lr_schedule, lr_final, warmup: learning rate in θ units (log-gain: 0.1 changes a
             gain by ~10% per step); "cosine" decays from lr to lr·lr_final over the iterations
@@ -93,13 +94,14 @@ class TunerSettings:
         noise: "fresh" (a new minibatch seed every iteration) or "fixed" (the same paths every
             iteration: a deterministic sample-average problem).
         grad_checkpoint: steps per activation-checkpoint segment (memory O(steps/segment) at ~2x
-            time); None picks 500 when steps x paths exceeds 1.5e6 (eagerly ~4 KiB of activations
-            per path-step were measured, so ~6 GiB).
+            time); None picks 500 when steps x paths exceeds 1.5e6 (eager autograd keeps ~4 KiB
+            of activations per path-step, measured, so ~6 GiB there).
         check_every: check the current gains every this many iterations (0: only the start and
             the last iterate).
-        check_paths: paths of the check batch (full verification horizon). 3,000 by default: a
-            candidate must pass it with no violation (500 let candidates with p ~ 2e-3 through;
-            1,000 let p ~ 3e-4 through, which then failed the 3,000-path verification).
+        check_paths: paths of the check batch (full verification horizon). 3,000 by default, the
+            size of a verification at 1e-3 (measured on example 1: 500 check paths let candidates
+            with p ~ 2e-3 through; 1,000 let p ~ 3e-4 through, which then fail a 3,000-path
+            verification).
         check_tail_level: a check passes when the estimated violation probability of its
             paths (cfc_torch.tail_exceedance of the per-path worst ratios, violating paths
             included) is <= this (default 1e-4); None: when no check path violates. Checks
@@ -120,7 +122,7 @@ class TunerSettings:
             (NUMERICS.md), and for ζ that bias flips the sign. Measured on example 1, 128 paths
             of 3 s: at the paper's gains autodiff dJ/dθ_ζ = +13.2 against CRN differences of
             -1.0 .. +1.4 (h = 0.2 .. 0.01); at a partly tuned point (c_1 = 3.4, ζ = 9.4) +2.4
-            against -7.5 .. -8.8, so pure autodiff walked ζ down into unsafe gains. For c_1
+            against -7.5 .. -8.8, so pure autodiff walks ζ down into unsafe gains. For c_1
             the two agree in sign (6.8 against 10.4). Cost: 2 forward passes (no graph) per
             entry, run as one population.
         margin_step, margin_floor, penalty_growth, penalty_cap: the safety margin adapts to the
@@ -130,15 +132,15 @@ class TunerSettings:
             penalty_growth (up to penalty_cap times CostWeights'), so the optimiser keeps more
             distance from the bounds than the minibatch alone asks for. Violations are rare tail
             events (on example 1 the median path peak is ~0.55 of kc_3 where 1 path in 1,000
-            crosses it) that 256 short paths cannot see, and lowering q0 alone was measured too
-            weak (the cost at the bound stays 1 per channel): c_1 stalled at 2.5 with 2-3
-            violations per 1,000 checked paths. margin_step = 0 and penalty_growth = 1 turn it off.
+            crosses it) that 256 short paths cannot see, and lowering q0 alone is too weak (the
+            cost at the bound stays 1 per channel; measured: c_1 stalls at 2.5 with 2-3
+            violations per 1,000 checked paths). margin_step = 0 and penalty_growth = 1 turn it off.
         backtrack: after a failed check, when some earlier iterate passed, go back to the best
             passing iterate, restart the optimiser's moments and multiply the learning rate by
-            this (a trust-region habit; None: keep going from the failed iterate). Measured on
-            example 1 without it: after the iterate passed at c_1 = 1.89, ζ = 9.4 the minibatch
-            cost kept pulling c_1 up (2.07 ... 2.52) for 20 iterations with 3-11 violating check
-            paths each, while the penalty weights grew 64-fold: those checks were spent away
+            this (a trust-region habit; None: keep going from the failed iterate). Without it,
+            measured on example 1: after an iterate passes at c_1 = 1.89, ζ = 9.4 the minibatch
+            cost keeps pulling c_1 up (2.07 ... 2.52) for 20 iterations with 3-11 violating check
+            paths each, while the penalty weights grow 64-fold: those checks are spent away
             from the frontier.
         risk: None (default): the cost's margin terms carry safety (tuning.cost, with the
             margin adaptation above). A RiskConstraint: minimise tracking and effort subject to a

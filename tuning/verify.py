@@ -65,8 +65,9 @@ class VerificationSettings:
         confidence: of the one-sided Clopper-Pearson bound.
         looks: number of candidates tested in sequence for one claim (Bonferroni); 1 normally.
         t_final, dt: horizon and step (None: the scenario's, 30 s and 1e-3 s for the presets).
-        dtype: "float64" (default: the reference scheme; measured to cost about the same as
-            float32 here, where per-op overhead dominates) or "float32".
+        dtype: "float64" (default: the reference scheme, in which claims are made) or "float32"
+            (faster on the compiled path: 8.2 against 4.4 M path-steps/s forward at 4,096 paths,
+            docs/performance.md).
         seed: the run seed; batch j uses seed_for(seed, role, j).
         role: "verify" (held-out, default) or "check" (the tuner's selection batches).
         brownian_bridge: also estimate crossings between grid points (reported, not counted:
