@@ -126,8 +126,8 @@ class TunerSettings:
             the two agree in sign (6.8 against 10.4). Cost: 2 forward passes (no graph) per
             entry, run as one population.
         margin_step, margin_floor, penalty_growth, penalty_cap: the safety margin adapts to the
-            checks (a penalty method driven by the full-horizon checks). Every check that sees a
-            violating path lowers the onset q0 of the margin terms by margin_step (not below
+            checks (a penalty method driven by the full-horizon checks). Every failed check (the
+            pass rule: check_tail_level) lowers the onset q0 of the margin terms by margin_step (not below
             margin_floor) and multiplies the weights of the margin terms (barrier and peak) by
             penalty_growth (up to penalty_cap times CostWeights'), so the optimiser keeps more
             distance from the bounds than the minibatch alone asks for. Violations are rare tail
