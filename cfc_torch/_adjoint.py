@@ -121,6 +121,12 @@ class _Rollout(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_S, grad_Bm):
+        if ctx.G is None:
+            raise RuntimeError(
+                "the fused adjoint of this simulate call has already run its backward (its stored states are "
+                "released then); a second backward (retain_graph=True) is not supported: simulate again for another "
+                "gradient, or use compile=False for autograd through the plain loop"
+            )
         engine, sig, eps, segment = ctx.engine, ctx.sig, ctx.eps, ctx.segment
         G = ctx.G
         steps = sig.shape[0]

@@ -12,8 +12,9 @@ graph:
 a compiled function grows with its number of tensor arguments and outputs (guards, output
 allocation), and at a few hundred paths that cost, not arithmetic, sets the speed.
 
-Compiled functions are cached per (scenario, dt, options) so repeated simulate calls with
-the same scenario reuse them (torch.compile guards on the config object's identity).
+Compiled engines are cached by content (`_content_key`: the plant's functions, dead zone,
+filter, fuzzy basis, options and the run's constants), at most CACHE_SIZE of them, so repeated
+simulate calls with equal scenarios reuse them.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -161,8 +163,23 @@ def _make_pure(cfg: StepConfig):
     return forward, forward_record, vjp
 
 
-_CACHE: dict[tuple, Engine] = {}
+_CACHE: OrderedDict[tuple, Engine] = OrderedDict()
 _LOCK = threading.Lock()
+#: Compiled engines kept (least recently used dropped first): each holds three compiled graphs.
+CACHE_SIZE = 8
+
+
+def _content_key(cfg: StepConfig, cpp: bool) -> tuple:
+    """What the compiled step depends on: the plant's functions and sizes, the dead zone, the
+    filter, the fuzzy basis, the controller options and the run's constants. Signals, the
+    initial state and the horizon enter as data, so scenarios that differ only there (e.g. a
+    `dataclasses.replace` of t_final or kb) share one engine."""
+    sc = cfg.scenario
+    fz = sc.fuzzy
+    centres = torch.as_tensor(fz.centres, dtype=torch.float64)
+    return (sc.plant.drift, sc.plant.diffusion, sc.plant.n, sc.plant.r, sc.dead_zone, sc.command_filter,
+            (tuple(centres.shape), tuple(centres.flatten().tolist()), float(fz.width)), sc.options,
+            cfg.dt, cfg.barrier_onset, cfg.state_limit, cfg.brownian_bridge, cpp)
 
 
 def cpp_wrapper_default() -> bool:
@@ -207,10 +224,11 @@ def get_engine(cfg: StepConfig, compile: bool, cpp_wrapper: bool | None = None) 
         why = " (compile disabled by CFC_TORCH_NO_COMPILE)" if compile else ""
         return Engine(cfg, "eager" + why, *_make_pure(cfg))
     cpp = cpp_wrapper_default() if cpp_wrapper is None else cpp_wrapper
-    key = (id(cfg.scenario), cfg.dt, cfg.barrier_onset, cfg.state_limit, cfg.brownian_bridge, cpp)
+    key = _content_key(cfg, cpp)
     with _LOCK:
         eng = _CACHE.get(key)
-        if eng is not None and eng.cfg.scenario is cfg.scenario:
+        if eng is not None:
+            _CACHE.move_to_end(key)
             return eng
         fwd, fwd_rec, vjp = _make_pure(cfg)
         base = {"cpp_wrapper": True} if cpp else {}
@@ -220,6 +238,8 @@ def get_engine(cfg: StepConfig, compile: bool, cpp_wrapper: bool | None = None) 
 
         eng = Engine(cfg, "compiled", comp(fwd), comp(fwd_rec), comp(vjp, **vjp_options(cpp)), cpp_wrapper=cpp)
         _CACHE[key] = eng
+        while len(_CACHE) > CACHE_SIZE:
+            _CACHE.popitem(last=False)
         return eng
 
 

@@ -175,3 +175,34 @@ def test_compiler_failures_fall_back_and_say_so(scenario, monkeypatch, fail_cpp,
     if fail_python:
         assert "no compiler (simulated)" in res.engine
     torch.testing.assert_close(res.int_e2, plain.int_e2, rtol=1e-12, atol=0)
+
+
+def test_engines_are_cached_by_content_and_the_cache_is_bounded(scenario, monkeypatch):
+    import dataclasses
+
+    from cfc_torch import _engine
+    from cfc_torch._step import StepConfig
+
+    def cfg(sc, dt=1e-3):
+        return StepConfig(scenario=sc, dt=dt, barrier_onset=0.8, state_limit=1e6, brownian_bridge=False)
+
+    monkeypatch.setattr(_engine, "_CACHE", type(_engine._CACHE)())
+    eng = _engine.get_engine(cfg(scenario), True)  # torch.compile is lazy: nothing compiles here
+    same = dataclasses.replace(scenario, t_final=12.0, kb=C.sines([3.0, 4.0, 6.0], [0.1, 0.2, 0.3], [1, 1, 2]))
+    assert _engine.get_engine(cfg(same), True) is eng  # signals and horizon are data, not graph
+    other_dz = dataclasses.replace(scenario, dead_zone=C.DeadZone(c_r=0.5, c_l=-1.9, m_r=1.0, m_l=1.2))
+    assert _engine.get_engine(cfg(other_dz), True) is not eng  # constants of the graph differ
+    assert _engine.get_engine(cfg(scenario, dt=2e-3), True) is not eng
+    for k in range(_engine.CACHE_SIZE + 3):
+        _engine.get_engine(cfg(scenario, dt=1e-3 * (k + 3)), True)
+    assert len(_engine._CACHE) == _engine.CACHE_SIZE
+
+
+def test_a_second_backward_through_the_fused_adjoint_is_a_clear_error(scenario):
+    leaves, G = _gains(scenario, True)
+    res = C.simulate(scenario, G, t_final=0.02, n_paths=2, seed=1, record_every=None, compile=True)
+    assert res.engine == "compiled + adjoint"
+    loss = res.int_e2.sum()
+    loss.backward(retain_graph=True)
+    with pytest.raises(RuntimeError, match="second backward"):
+        loss.backward()
