@@ -15,7 +15,7 @@ generator), but are again fixed by the seed on that kind of device. On the CPU b
 from __future__ import annotations
 
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import CancelledError, Future, ThreadPoolExecutor
 
 import torch
 
@@ -37,11 +37,15 @@ class NoiseStream:
     prefetch: from the first `take` on, draw the next block in a background thread while the
     caller works on this one (CPU generator only; one block more in memory). The blocks are
     the same: every draw, in either thread, holds one lock and appends the generator's next
-    block under its index. The draw (~50 million normals a second on one core here, not
+    block under its index. An error in the background draw is raised in the caller, by the
+    `take` that needs that block (the stream is unusable afterwards). The draw (~50 million normals a second on one core here, not
     parallel) then overlaps the simulation instead of stalling it, where a core is free: 4,096
     paths, f64, one intra-op thread, 6,000 steps, median 4.43 -> 4.63 M path-steps/s (noise
     given: 4.54; README "Noise"). Where the interpreter is shutting down (no new threads), the
     caller draws.
+
+    A context manager: ``with NoiseStream(...) as s:`` stops the background thread on the way
+    out, also when the body raises (`close`).
     """
 
     def __init__(self, paths: int, r: int, seed: int, *, dtype: torch.dtype, device: torch.device | str,
@@ -71,6 +75,14 @@ class NoiseStream:
         self._handed = 0  # blocks handed out
         self._prefetch = prefetch and where.type == "cpu"
         self._pool: ThreadPoolExecutor | None = None
+        self._pending: Future | None = None  # the background draw of block self._handed, if any
+        self._broken: BaseException | None = None  # the error of a failed background draw
+
+    def __enter__(self) -> NoiseStream:  # noqa: PYI034 - typing.Self needs Python 3.11
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
 
     def _fill(self, upto: int) -> None:
         """Draw the generator's blocks up to index `upto` (in whichever thread calls it)."""
@@ -83,6 +95,17 @@ class NoiseStream:
 
     def _next_block(self) -> torch.Tensor:
         i = self._handed
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            try:
+                pending.result()  # the background draw of block i: its error, if any, is raised here
+            except CancelledError:
+                pass  # closed before it started: drawn below
+            except BaseException as exc:
+                if pending.done() and pending.exception() is exc:  # the worker's error (not a Ctrl-C here)
+                    self._broken = exc
+                    self.close()
+                raise
         self._fill(i)  # returns at once if the background thread has drawn it
         block = self._ready.pop(i)
         self._handed += 1
@@ -91,7 +114,7 @@ class NoiseStream:
             try:
                 if self._pool is None:
                     self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfc-noise")
-                self._pool.submit(self._fill, ahead)  # the next block, drawn while the caller works
+                self._pending = self._pool.submit(self._fill, ahead)  # the next block, drawn while the caller works
             except RuntimeError:  # interpreter shutting down: no new threads; draw in the caller
                 self._prefetch = False
         elif self._pool is not None:
@@ -99,6 +122,9 @@ class NoiseStream:
         return block
 
     def take(self, k: int) -> torch.Tensor:
+        if self._broken is not None:
+            raise NoiseError(f"this noise stream failed while drawing a block ({type(self._broken).__name__}: "
+                             f"{self._broken}); make a new one") from self._broken
         if self._steps is not None and self._taken + k > self._steps:
             raise NoiseError(f"take({k}) after {self._taken} steps: this noise stream was made for steps = "
                              f"{self._steps}; make it with more steps (or steps=None)")
@@ -114,11 +140,12 @@ class NoiseStream:
         return out.to(dtype=self.dtype, device=self.device)
 
     def close(self) -> None:
-        """Stop the background thread; a block it is drawing is kept and handed out in turn."""
+        """Stop the background thread and wait for it; a block it was drawing is kept and handed
+        out in turn, one it had not started is drawn by the caller if the stream is used again."""
         self._prefetch = False
         if self._pool is not None:
-            self._pool.shutdown(wait=False)
-            self._pool = None
+            pool, self._pool = self._pool, None
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def __del__(self) -> None:
         pool = getattr(self, "_pool", None)

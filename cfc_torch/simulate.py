@@ -206,53 +206,57 @@ def simulate(
     if compile:
         eng, engine_name = _compiled_engine(cfg, state, sig, g, need_grad, M)
 
-    rec_rows: list[int] = []
-    recs: list = []
-    if eng is not None and need_grad and record_every is None:
-        # Fast gradient: fused forward without a graph, fused per-step VJPs backward.
-        eps_all = noise if stream is None else stream.take(steps)
-        segment = checkpoint_every or auto_segment(state, steps)
-        state = rollout_with_adjoint(eng, state, sig[:steps], eps_all, g, segment=segment)
-        engine_name += " + adjoint"
-    elif eng is not None and need_grad:
-        # Recording trajectories with gradients: autograd through the eager step.
-        engine_name = "eager (compiled path has no gradient with recorded trajectories; use record_every=None)"
-        eng = None
-    if eng is not None and not (need_grad and record_every is None):
-        S, Bm = pack_state(state)
-        G = pack_gains(g).contiguous()
-        k = 0
-        eps0 = torch.zeros(M, sc.plant.r, dtype=dtype, device=device)
-        warm = {"forward": (S, Bm, sig[0], eps0, G)}
-        if record_every is not None:
-            warm["forward_record"] = warm["forward"]
-        with torch.no_grad(), eng.unguarded(warm):
+    try:  # the seeded stream's background draw never outlives this call, also when it raises
+        rec_rows: list[int] = []
+        recs: list = []
+        if eng is not None and need_grad and record_every is None:
+            # Fast gradient: fused forward without a graph, fused per-step VJPs backward.
+            eps_all = noise if stream is None else stream.take(steps)
+            segment = checkpoint_every or auto_segment(state, steps)
+            state = rollout_with_adjoint(eng, state, sig[:steps], eps_all, g, segment=segment)
+            engine_name += " + adjoint"
+        elif eng is not None and need_grad:
+            # Recording trajectories with gradients: autograd through the eager step.
+            engine_name = "eager (compiled path has no gradient with recorded trajectories; use record_every=None)"
+            eng = None
+        if eng is not None and not (need_grad and record_every is None):
+            S, Bm = pack_state(state)
+            G = pack_gains(g).contiguous()
+            k = 0
+            eps0 = torch.zeros(M, sc.plant.r, dtype=dtype, device=device)
+            warm = {"forward": (S, Bm, sig[0], eps0, G)}
+            if record_every is not None:
+                warm["forward_record"] = warm["forward"]
+            with torch.no_grad(), eng.unguarded(warm):
+                while k < steps:
+                    k1 = min(steps, k + BLOCK)
+                    eps = noise[k:k1] if stream is None else stream.take(k1 - k)
+                    for j in range(k, k1):
+                        if record_every is not None and j % record_every == 0:
+                            S, Bm, *rec = eng.forward_record(S, Bm, sig[j], eps[j - k], G)
+                            recs.append(Record(*rec))
+                            rec_rows.append(j)
+                        else:
+                            S, Bm = eng.forward(S, Bm, sig[j], eps[j - k], G)
+                    k = k1
+            state = unpack_state(S, Bm, sc.n)
+        elif eng is None:
+            seg = checkpoint_every or BLOCK
+            k = 0
             while k < steps:
-                k1 = min(steps, k + BLOCK)
+                k1 = min(steps, k + seg)
                 eps = noise[k:k1] if stream is None else stream.take(k1 - k)
-                for j in range(k, k1):
-                    if record_every is not None and j % record_every == 0:
-                        S, Bm, *rec = eng.forward_record(S, Bm, sig[j], eps[j - k], G)
-                        recs.append(Record(*rec))
-                        rec_rows.append(j)
-                    else:
-                        S, Bm = eng.forward(S, Bm, sig[j], eps[j - k], G)
+                mask = [record_every is not None and (j % record_every == 0) for j in range(k, k1)]
+                rec_rows += [j for j in range(k, k1) if mask[j - k]]
+                if checkpoint_every is not None and need_grad:
+                    state, seg_recs = _checkpointed(state, sig[k:k1], eps, g, cfg, mask, step)
+                else:
+                    state, seg_recs = _segment(state, sig[k:k1], eps, g, cfg, mask, step)
+                recs += seg_recs
                 k = k1
-        state = unpack_state(S, Bm, sc.n)
-    elif eng is None:
-        seg = checkpoint_every or BLOCK
-        k = 0
-        while k < steps:
-            k1 = min(steps, k + seg)
-            eps = noise[k:k1] if stream is None else stream.take(k1 - k)
-            mask = [record_every is not None and (j % record_every == 0) for j in range(k, k1)]
-            rec_rows += [j for j in range(k, k1) if mask[j - k]]
-            if checkpoint_every is not None and need_grad:
-                state, seg_recs = _checkpointed(state, sig[k:k1], eps, g, cfg, mask, step)
-            else:
-                state, seg_recs = _segment(state, sig[k:k1], eps, g, cfg, mask, step)
-            recs += seg_recs
-            k = k1
+    finally:
+        if stream is not None:
+            stream.close()
     # Final index: evaluate the controller at s_steps (for v, u, ξ and the checks), no update.
     state, last = step(state, sig[steps], None, g, cfg, final=True)
     if record_every is not None:

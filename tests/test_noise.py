@@ -143,3 +143,66 @@ def test_simulate_seeded_over_several_blocks_uses_the_stream():
                            record_every=None)
     for name in ("int_e2", "peak_x", "int_u2"):
         assert torch.equal(getattr(seeded, name), getattr(given, name)), name
+
+
+def _noise_threads():
+    import threading
+
+    return [t for t in threading.enumerate() if t.name.startswith("cfc-noise") and t.is_alive()]
+
+
+def test_a_background_draw_error_is_raised_in_the_caller(monkeypatch):
+    import threading
+
+    real = torch.randn
+
+    def randn(*args, **kwargs):
+        if threading.current_thread().name.startswith("cfc-noise"):
+            raise MemoryError("no room for the next block")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "randn", randn)
+    stream = NoiseStream(2, 1, seed=3, dtype=torch.float64, device="cpu", steps=3 * BLOCK, prefetch=True)
+    first = stream.take(BLOCK)  # drawn by the caller; block 1 goes to the background thread, which fails
+    assert torch.equal(first, _reference(BLOCK, 2, 1, seed=3))
+    with pytest.raises(MemoryError, match="no room"):
+        stream.take(1)
+    with pytest.raises(NoiseError, match="failed while drawing a block .*MemoryError"):
+        stream.take(1)  # the generator's position is unknown after a failed draw: no silent second try
+    assert not _noise_threads()
+
+
+def test_the_stream_is_a_context_manager_that_stops_its_thread():
+    with NoiseStream(3, 1, seed=2, dtype=torch.float64, device="cpu", steps=4 * BLOCK, prefetch=True) as stream:
+        head = stream.take(10)
+        assert _noise_threads(), "the next block is drawn in the background"
+    assert not _noise_threads()
+    # a stream closed mid-way still hands out the same sequence if it is used again
+    rest = stream.take(2 * BLOCK)
+    assert torch.equal(torch.cat([head, rest]), _reference(2 * BLOCK + 10, 3, 1, seed=2))
+
+
+def test_simulate_stops_the_noise_thread_when_the_loop_raises():
+    import cfc_torch as C
+
+    class PlantBroke(Exception):
+        pass
+
+    calls = {"n": 0}
+    sc0 = C.presets.paper_example_1()
+
+    def drift(t, x):
+        calls["n"] += 1
+        if calls["n"] > 20:  # well after the first block is taken and the next one is being drawn
+            raise PlantBroke("drift failed at step ~20")
+        return C.presets.example_1_drift(t, x)
+
+    import dataclasses
+
+    sc = dataclasses.replace(sc0, plant=dataclasses.replace(sc0.plant, drift=drift))
+    with pytest.raises(PlantBroke) as caught, torch.no_grad():
+        C.simulate(sc, sc.paper_gains, t_final=3.0, n_paths=2, seed=0, record_every=None)
+    # The traceback (held here, as by any caller that handles the error) keeps simulate's frame
+    # and its stream alive: only an explicit close stops the thread.
+    assert caught.traceback and calls["n"] > 20
+    assert not _noise_threads(), "simulate left the stream's background thread running"

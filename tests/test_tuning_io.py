@@ -2,11 +2,24 @@
 
 import json
 import math
+import os
+import stat
 
 import pytest
 import torch
 
-from tuning.io import atomic_write_text, jsonable, load_checkpoint, read_json, save_checkpoint, write_csv, write_json
+from tuning.io import (
+    CheckpointError,
+    atomic_write_bytes,
+    atomic_write_text,
+    jsonable,
+    load_checkpoint,
+    read_json,
+    remove_stale_temps,
+    save_checkpoint,
+    write_csv,
+    write_json,
+)
 from tuning.report import comparison_table, gains_table
 from tuning.verify import VerificationReport
 
@@ -31,6 +44,73 @@ def test_interrupted_write_keeps_the_old_file(tmp_path, monkeypatch):
         write_json(p, {"a": 2})
     assert read_json(p) == {"a": 1}
     assert [q.name for q in tmp_path.iterdir()] == ["f.json"]
+
+
+def test_a_write_fsyncs_the_file_and_then_its_folder(tmp_path, monkeypatch):
+    synced = []
+    real = os.fsync
+
+    def fsync(fd):
+        synced.append("dir" if stat.S_ISDIR(os.fstat(fd).st_mode) else "file")
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    atomic_write_text(tmp_path / "new" / "f.txt", "x")
+    # the new folder's entry in tmp_path, then the file's data, then the rename in the folder
+    assert synced == ["dir", "file", "dir"]
+    synced.clear()
+    atomic_write_text(tmp_path / "new" / "f.txt", "y")
+    assert synced == ["file", "dir"]
+
+
+def test_the_file_mode_follows_the_umask_without_setting_it(tmp_path, monkeypatch):
+    mask = 0o027
+    old = os.umask(mask)  # the test sets it; atomic writes must only read its effect
+    try:
+        def no_umask(*args):
+            raise AssertionError("atomic_write_bytes changed the process umask")
+
+        monkeypatch.setattr(os, "umask", no_umask)
+        atomic_write_bytes(tmp_path / "f.bin", b"1")
+        monkeypatch.undo()
+        assert stat.S_IMODE(os.stat(tmp_path / "f.bin").st_mode) == 0o666 & ~mask
+    finally:
+        os.umask(old)
+
+
+def test_stale_temps_of_a_killed_write_are_removed(tmp_path, monkeypatch):
+    p = tmp_path / "checkpoint.pt"
+    atomic_write_bytes(p, b"old")
+
+    class Killed(BaseException):  # like SIGKILL between the temp file and the rename: no cleanup runs
+        pass
+
+    def die(*args):
+        raise Killed
+
+    monkeypatch.setattr(os, "replace", die)
+    monkeypatch.setattr(os, "unlink", die)
+    with pytest.raises(Killed):
+        atomic_write_bytes(p, b"new")
+    monkeypatch.undo()
+    (tmp_path / ".hidden.tmp").write_text("a user's file, not ours")
+    temps = sorted(q.name for q in tmp_path.iterdir() if q.name.startswith(".checkpoint.pt."))
+    assert len(temps) == 1 and p.read_bytes() == b"old"
+    assert [q.name for q in remove_stale_temps(tmp_path)] == temps
+    assert sorted(q.name for q in tmp_path.iterdir()) == [".hidden.tmp", "checkpoint.pt"]
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint", b"PK\x03\x04 truncated zip"])
+def test_an_unreadable_checkpoint_is_a_checkpoint_error(tmp_path, content):
+    p = tmp_path / "checkpoint.pt"
+    p.write_bytes(content)
+    with pytest.raises(CheckpointError, match="checkpoint.pt is not a readable checkpoint.*delete it"):
+        load_checkpoint(p)
+    with pytest.raises(CheckpointError, match="cannot read the checkpoint"):
+        load_checkpoint(tmp_path)
+    save_checkpoint(p, [1, 2])  # a list, not a dict
+    with pytest.raises(CheckpointError, match="holds a list"):
+        load_checkpoint(p)
 
 
 def test_jsonable_and_csv(tmp_path):
