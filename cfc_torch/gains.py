@@ -41,6 +41,17 @@ def _as_tensor(name: str, value: Any) -> torch.Tensor:
     return t
 
 
+def _numeric_tree(value: Any) -> bool:
+    """A number (not a bool), a tensor, or a non-empty list of such (nested): JSON-like gain input."""
+    if isinstance(value, torch.Tensor):
+        return True
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, (int, float)):
+        return True
+    return isinstance(value, (list, tuple)) and len(value) > 0 and all(_numeric_tree(v) for v in value)
+
+
 @dataclass(frozen=True, kw_only=True)
 class Gains:
     """Design gains, eqs. (25)-(27), (39)-(41), (53)-(55) and filter (13).
@@ -178,6 +189,11 @@ class Gains:
         unknown = sorted(set(data) - {f.name for f in fields(cls)})
         if unknown:
             raise GainsError(f"gains dict has unknown keys {unknown}; allowed: c, a, gamma, sigma, zeta, zeta_m")
+        for key in ("c", "a", "gamma", "sigma", "zeta", "zeta_m"):
+            value = data.get(key)
+            if not (_numeric_tree(value) or (key == "zeta_m" and value is None)):
+                raise GainsError(f"gains {key} = {value!r}; give a number or a non-empty list of numbers (a list of "
+                                 "lists for a population)" + (", or null (tied to zeta)" if key == "zeta_m" else ""))
         return cls(**{k: data.get(k) for k in ("c", "a", "gamma", "sigma", "zeta", "zeta_m")})
 
     @classmethod

@@ -47,39 +47,46 @@ class Plant:
     name: str = "plant"
 
     def __post_init__(self) -> None:
-        if not isinstance(self.n, int) or self.n < 2:
+        if not isinstance(self.n, int) or isinstance(self.n, bool) or self.n < 2:
             raise ScenarioError(f"Plant.n = {self.n!r}; the controller needs an int n >= 2 (one state: use n = 2 with a trivial chain)")
-        if not isinstance(self.r, int) or self.r < 1:
+        if not isinstance(self.r, int) or isinstance(self.r, bool) or self.r < 1:
             raise ScenarioError(f"Plant.r = {self.r!r}; give the number of Wiener channels as an int >= 1")
         if not callable(self.drift) or not callable(self.diffusion):
             raise ScenarioError("Plant.drift and Plant.diffusion must be callables f(t, x) and h(t, x)")
 
     def check(self, x: torch.Tensor) -> None:
-        """Call drift and diffusion once on x (paths, n) and check shape, dtype and device.
+        """Call drift and diffusion on x (paths, n) and check shape, dtype, device and finiteness.
 
+        Both run twice, on x and on x with one more row, so that a callable written for one
+        fixed number of paths is caught here rather than inside a simulation.
         Raises ScenarioError naming the callable, what came back and what was expected.
         """
         t = torch.zeros((), dtype=x.dtype, device=x.device)
+        for xs in (x, torch.cat([x, x[:1]])):
+            for name, fn in (("drift", self.drift), ("diffusion", self.diffusion)):
+                self._check_output(name, fn, t, xs)
+
+    def _check_output(self, name: str, fn: Drift, t: torch.Tensor, x: torch.Tensor) -> None:
         paths = x.shape[0]
-        for name, fn, shape in (
-            ("drift", self.drift, (paths, self.n)),
-            ("diffusion", self.diffusion, (paths, self.n, self.r)),
-        ):
-            try:
-                out = fn(t, x)
-            except Exception as exc:  # a user callable: report what failed, keep the cause
-                raise ScenarioError(f"Plant.{name}(t, x) raised {type(exc).__name__}: {exc} for x of shape {tuple(x.shape)}") from exc
-            if not isinstance(out, torch.Tensor):
-                raise ScenarioError(f"Plant.{name} returned {type(out).__name__}; expected a torch.Tensor of shape {shape}")
-            if tuple(out.shape) != shape:
-                raise ScenarioError(
-                    f"Plant.{name} returned shape {tuple(out.shape)} for x of shape {tuple(x.shape)}; expected {shape}"
-                    + (" (row i is h_i^T, r noise channels)" if name == "diffusion" else "")
-                )
-            if out.dtype != x.dtype or out.device != x.device:
-                raise ScenarioError(
-                    f"Plant.{name} returned dtype {out.dtype} on {out.device} for x of dtype {x.dtype} on {x.device}; "
-                    "build every tensor from x (e.g. torch.stack of functions of x's columns)"
-                )
-            if not bool(torch.isfinite(out).all()):
-                raise ScenarioError(f"Plant.{name} returned non-finite values at the initial state")
+        shape = (paths, self.n) if name == "drift" else (paths, self.n, self.r)
+        try:
+            out = fn(t, x)
+        except Exception as exc:  # a user callable: report what failed, keep the cause
+            raise ScenarioError(f"Plant.{name}(t, x) raised {type(exc).__name__}: {exc} for x of shape {tuple(x.shape)}; "
+                                f"it must map t (0-dim) and x (paths, n) to a tensor of shape {shape}") from exc
+        if not isinstance(out, torch.Tensor):
+            raise ScenarioError(f"Plant.{name} returned {type(out).__name__}; expected a torch.Tensor of shape {shape}")
+        if tuple(out.shape) != shape:
+            raise ScenarioError(
+                f"Plant.{name} returned shape {tuple(out.shape)} for x of shape {tuple(x.shape)}; expected {shape}"
+                + (" (row i is h_i^T, r noise channels)" if name == "diffusion" else "")
+                + "; build the output from x's columns so that it has one row per path"
+            )
+        if out.dtype != x.dtype or out.device != x.device:
+            raise ScenarioError(
+                f"Plant.{name} returned dtype {out.dtype} on {out.device} for x of dtype {x.dtype} on {x.device}; "
+                "build every tensor from x (e.g. torch.stack of functions of x's columns)"
+            )
+        if not bool(torch.isfinite(out).all()):
+            raise ScenarioError(f"Plant.{name} returned non-finite values at the initial state "
+                                f"({out.detach().reshape(-1)[:6].tolist()} ...); make it finite there")

@@ -1,17 +1,27 @@
 """Command line: `cfc-tune` and `cfc-verify` (console scripts in pyproject.toml).
 
     cfc-tune --preset paper-example-1 --out runs/ex1                 # tune, verify, print the table
-    cfc-tune --preset paper-example-1 --out runs/ex1 --resume        # continue after Ctrl-C
+    cfc-tune --preset paper-example-1 --out runs/ex1 --resume        # continue after Ctrl-C or a kill
+    cfc-tune --preset paper-example-1 --out runs/ex1 --resume auto   # continue if there is a run, else start
     cfc-tune --preset paper-example-1 --out runs/tiny --iterations 3 --paths 16 --horizon 2
     cfc-tune --config tuning/configs/paper_example_2_amended.toml --out runs/ex2
     cfc-verify runs/ex1/gains.json --preset paper-example-1 --paths 3000 --seed 1
 
 --horizon/--dt set the scenario's horizon and step (checks, verification, and the minibatches
 unless --tune-horizon is shorter). Exit codes: 0 verified, 3 finished but not verified, 2 bad
-input (with a message), 130 Ctrl-C (cfc-tune: checkpoint saved; the same command with
---resume continues it and gives the result an uninterrupted run would have given).
+input (`error: ...` on stderr, before any simulation starts), 130 Ctrl-C (cfc-tune: checkpoint
+saved; the same command with --resume continues it and gives the result an uninterrupted run
+would have given; so does a run killed outright, e.g. by SIGKILL, from its last checkpoint).
+
+--resume continues the run in --out and refuses when there is none; --resume auto continues it
+when there is one and starts afresh when there is none. Both refuse a checkpoint of another
+job (another scenario content, plant source or setting), naming what differs.
 
 Precedence of settings: built-in defaults < the --config file < command-line flags.
+
+Process-wide state: the commands (not the library) set torch's intra-op threads
+(`--threads`, torch.set_num_threads) and raise dynamo's recompile limit (`_allow_recompiles`)
+for the rest of the process; nothing else global is changed.
 """
 
 from __future__ import annotations
@@ -21,6 +31,7 @@ import dataclasses
 import math
 import shlex
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, TextIO
@@ -32,12 +43,12 @@ from cfc_torch import Gains
 
 from .config import Config, ConfigError, load_config, preset_scenario
 from .cost import CostWeights
-from .io import write_json
+from .io import CheckpointError, remove_stale_temps, write_json
 from .optimise import TunerSettings, TuningInterrupted, minibatch_horizon
 from .params import GainSpace, ParamError, gentle_start, parse_tune
 from .report import comparison_table
 from .run import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_NOT_VERIFIED, EXIT_VERIFIED, RunError, TuneJob, run_job
-from .seeds import SeedError
+from .seeds import SeedError, role_range
 from .verify import VerificationSettings, check_feasible, verify_population
 
 __all__ = ["Progress", "tune_main", "verify_main"]
@@ -102,7 +113,8 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="run seed; noise seeds by role derive from it (default 0)")
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run on a scenario whose bounds reach <= 0 (results are never verified there)")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: fastest here)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: fastest here; "
+                   "process-wide, torch.set_num_threads)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                    help="use simulate's fused torch.compile path (default; it falls back to eager where it cannot "
                    "compile; --no-compile for tiny runs, where compiling costs more than it saves)")
@@ -118,34 +130,95 @@ def _resolve_scenario(args: argparse.Namespace, cfg: Config | None) -> tuple[cfc
         sc, info = cfg.scenario, {"config": str(args.config)}
     else:
         raise ConfigError("no scenario: give --preset NAME (e.g. paper-example-1) or a --config with [scenario]")
-    kw = {}
-    if args.horizon is not None:
-        kw["t_final"] = args.horizon
-    if args.dt is not None:
-        kw["dt"] = args.dt
-    if kw:
-        sc = dataclasses.replace(sc, **kw)
+    for flag, key, value in (("--horizon", "t_final", args.horizon), ("--dt", "dt", args.dt)):
+        if value is not None:
+            try:
+                sc = dataclasses.replace(sc, **{key: value})
+            except cfc_torch.CFCError as exc:
+                raise ConfigError(f"{flag} {value:g}: {exc}") from exc
     steps = sc.t_final / sc.dt
     if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
         raise ConfigError(f"--horizon {sc.t_final:g} is not a whole number of steps --dt {sc.dt:g}")
     return sc, info
 
 
-def _settings(cls: type, base: dict[str, Any], flags: dict[str, Any], where: str) -> Any:
-    kw = dict(base)
-    kw.update({k: v for k, v in flags.items() if v is not None})
+def _settings(cls: type, base: dict[str, Any], flags: dict[str, Any], where: str,
+              names: dict[str, str] | None = None) -> Any:
+    """cls from the config's values overridden by the given flags; a bad flag is named as typed."""
+    given = {k: v for k, v in flags.items() if v is not None}
+    for key, value in given.items():
+        if names and key in names:
+            try:
+                cls(**{key: value})  # each flag alone against the defaults: the error names the flag
+            except (ValueError, TypeError) as exc:
+                shown = ",".join(value) if isinstance(value, tuple) else value
+                raise ConfigError(f"{names[key]} {shown}: {exc}") from exc
     try:
-        return cls(**kw)
-    except TypeError as exc:
+        return cls(**{**base, **given})
+    except (ValueError, TypeError) as exc:
         raise ConfigError(f"{where}: {exc}") from exc
 
 
-def _load_gains_file(path: Path) -> tuple[Gains, dict[str, Any]]:
+def _check_positive_int(flag: str, value: int | None, minimum: int = 1, meaning: str = "") -> None:
+    if value is not None and value < minimum:
+        raise ConfigError(f"{flag} {value}: give an integer >= {minimum}{meaning}")
+
+
+def _check_seed(seed: Any, where: str) -> None:
+    try:
+        role_range(seed, "tune")
+    except SeedError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+
+
+def _first_existing(path: Path) -> Path:
+    at = path
+    while not at.exists() and at.parent != at:
+        at = at.parent
+    return at
+
+
+def _check_writable(flag: str, path: Path, folder: Path) -> None:
+    """Refuse an output path whose folder cannot be made or written (checked before any work)."""
+    at = _first_existing(folder)
+    if not at.is_dir():
+        raise ConfigError(f"{flag} {path}: {at} is a file, so no folder can be made there; give another path")
+    try:
+        tempfile.TemporaryFile(dir=at).close()
+    except OSError as exc:
+        raise ConfigError(f"{flag} {path}: cannot write in {at} ({exc.strerror}); give a writable folder") from exc
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: an existing file, not a folder; give a folder (a new one, or the folder "
+                          "of the run to continue with --resume)")
+    _check_writable("--out", out, out)
+
+
+def _check_json_target(path: Path) -> None:
+    if path.is_dir():
+        raise ConfigError(f"--json {path}: an existing folder; give a file name, e.g. {path / 'verify.json'}")
+    _check_writable("--json", path, path.parent)
+
+
+def _load_gains_file(path: Path, n: int) -> tuple[Gains, dict[str, Any]]:
+    """One set of gains for n channels from a JSON file (a cfc-tune gains.json or {c, a, ...})."""
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the gains file ({exc.strerror})") from exc
-    gains = Gains.from_json(text)
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file in UTF-8 ({exc.reason} at byte {exc.start}); give a gains "
+                          "JSON file") from exc
+    try:
+        gains = Gains.from_json(text)
+        population = gains.population
+        gains.broadcast(n, dtype=torch.float64, device="cpu")  # n channels (or scalars)
+    except cfc_torch.CFCError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    if population is not None:
+        raise ConfigError(f"{path} holds {population} candidates (lists of lists); give one set of gains")
     meta: dict[str, Any] = {}
     try:
         import json
@@ -188,9 +261,22 @@ def _fail(msg: str) -> int:
     return EXIT_BAD_INPUT
 
 
+def _without_resume(argv: list[str]) -> list[str]:
+    """argv without its --resume / --resume MODE / --resume=MODE."""
+    out, skip = [], False
+    for a in argv:
+        if skip and a in RESUME_MODES:
+            skip = False
+            continue
+        skip = a == "--resume"
+        if not skip and not a.startswith("--resume="):
+            out.append(a)
+    return out
+
+
 def _continue_with(argv: list[str], resume: bool = True) -> str:
     """The cfc-tune command line that continues an interrupted run (with --resume if it saved one)."""
-    return shlex.join(["cfc-tune", *[a for a in argv if a != "--resume"], *(["--resume"] if resume else [])])
+    return shlex.join(["cfc-tune", *_without_resume(argv), *(["--resume"] if resume else [])])
 
 
 def _interrupted() -> int:
@@ -210,12 +296,17 @@ def _interrupted() -> int:
 
 
 # ---------------------------------------------------------------------------- cfc-tune
+RESUME_MODES = ("on", "auto")
+
+
 def _tune_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cfc-tune", description="Autotune the controller gains on a scenario, verify them on held-out "
                 "noise and print a table of tuned against paper gains.")
     _scenario_args(p)
     p.add_argument("--out", type=Path, required=True, help="output folder (gains.json, history.csv, report.txt, checkpoint.pt)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--resume", nargs="?", const="on", choices=RESUME_MODES, default=None,
+                   help="continue the run in --out from its checkpoint (refused if there is none, or if it is "
+                   "another job's); '--resume auto': continue it if there is one, else start afresh")
     p.add_argument("--tune", help="gains to tune, comma-separated (default: c,a,gamma,sigma,zeta)")
     p.add_argument("--start", default="auto",
                    help="start gains: 'auto' (default: check the paper gains and their gentle variant, start from "
@@ -255,51 +346,94 @@ def _tune_parser() -> argparse.ArgumentParser:
 START_MODES = ("auto", "paper", "gentle")
 
 
+_TUNER_FLAGS = {"iterations": "--iterations", "paths": "--paths", "horizon": "--tune-horizon", "dt": "--dt",
+                "lr": "--lr", "grad_clip": "--grad-clip", "grad_checkpoint": "--grad-checkpoint",
+                "check_every": "--check-every", "check_paths": "--check-paths",
+                "check_tail_level": "--check-tail-level", "seed": "--seed", "fd_step": "--fd-step",
+                "zeroth_order": "--zeroth-order"}
+_VERIFY_FLAGS = {"paths": "--verify-paths", "batch": "--verify-batch", "level": "--level",
+                 "confidence": "--confidence", "seed": "--seed"}
+
+
+def _tuner_settings(args: argparse.Namespace, cfgt: dict[str, Any], seed: int, compile_: bool) -> TunerSettings:
+    _check_positive_int("--patience", args.patience, 0, " (0: never stop early)")
+    flags = {
+        "iterations": args.iterations, "paths": args.paths, "horizon": args.tune_horizon, "dt": args.dt, "lr": args.lr,
+        "optimizer": args.optimizer, "lr_schedule": args.lr_schedule, "noise": args.noise, "dtype": args.dtype,
+        "grad_clip": args.grad_clip, "grad_checkpoint": args.grad_checkpoint, "check_every": args.check_every,
+        "check_paths": args.check_paths, "seed": seed, "check_tail_level": args.check_tail_level or None,
+        "allow_infeasible": True if args.allow_infeasible else None, "compile": compile_, "fd_step": args.fd_step,
+        "zeroth_order": None if args.zeroth_order is None else tuple(
+            n.strip() for n in args.zeroth_order.split(",") if n.strip() and n.strip() != "none"),
+    }
+    settings = _settings(TunerSettings, cfgt, flags, "tuner settings", _TUNER_FLAGS)
+    if args.patience is not None:
+        settings = dataclasses.replace(settings, patience=None if args.patience == 0 else args.patience)
+    if args.check_tail_level == 0:
+        settings = dataclasses.replace(settings, check_tail_level=None)
+    return settings
+
+
+def _check_minibatch_steps(scenario: cfc_torch.Scenario, settings: TunerSettings) -> None:
+    horizon, dt = minibatch_horizon(scenario, settings)
+    steps = horizon / dt
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        raise ConfigError(f"the minibatch horizon {horizon:g} s (--tune-horizon or [tune] horizon, at most the "
+                          f"scenario's) is not a whole number of steps dt = {dt:g}; pick a horizon that is")
+
+
+def _start_gains(args: argparse.Namespace, cfg: Config | None, scenario: cfc_torch.Scenario) -> Gains:
+    if args.start not in START_MODES:
+        return _load_gains_file(Path(args.start), scenario.n)[0]
+    if cfg is not None and cfg.start is not None:
+        try:
+            cfg.start.broadcast(scenario.n, dtype=torch.float64, device="cpu")
+        except cfc_torch.CFCError as exc:
+            raise ConfigError(f"{args.config}: [start]: {exc}") from exc
+        return cfg.start
+    if scenario.paper_gains is not None:
+        return scenario.paper_gains
+    raise ConfigError("no start gains: the scenario has no paper gains; give [start] in the config or --start FILE")
+
+
 def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
+    _check_positive_int("--threads", args.threads)
+    _check_positive_int("--random-search", args.random_search, 0, " (0: no random search)")
+    _check_out(args.out)
     cfg = load_config(args.config) if args.config else None
     scenario, info = _resolve_scenario(args, cfg)
     cfgt = dict(cfg.tuner) if cfg else {}
     seed = args.seed if args.seed is not None else cfgt.pop("seed", 0)
     cfgt.pop("seed", None)
+    _check_seed(seed, "--seed" if args.seed is not None else "[tune].seed")
     if "horizon" in cfgt and args.tune_horizon is None:
         args.tune_horizon = cfgt.pop("horizon")
-    patience = args.patience
     # The CLI compiles by default (the library's settings do not); a config's [tune] compile counts too.
     compile_ = args.compile if args.compile is not None else bool(cfgt.pop("compile", True))
     cfgv = dict(cfg.verify) if cfg else {}
     cfgv.pop("compile", None)
-    flags = dict(iterations=args.iterations, paths=args.paths, horizon=args.tune_horizon, dt=args.dt, lr=args.lr,
-                 optimizer=args.optimizer, lr_schedule=args.lr_schedule, noise=args.noise, dtype=args.dtype,
-                 grad_clip=args.grad_clip, grad_checkpoint=args.grad_checkpoint, check_every=args.check_every,
-                 check_paths=args.check_paths, seed=seed,
-                 check_tail_level=args.check_tail_level or None, allow_infeasible=True if args.allow_infeasible else None,
-                 compile=compile_, fd_step=args.fd_step,
-                 zeroth_order=None if args.zeroth_order is None else tuple(
-                     n.strip() for n in args.zeroth_order.split(",") if n.strip() and n.strip() != "none"))
-    settings = _settings(TunerSettings, cfgt, flags, "tuner settings")
-    if patience is not None:
-        settings = dataclasses.replace(settings, patience=None if patience == 0 else patience)
-    if args.check_tail_level == 0:
-        settings = dataclasses.replace(settings, check_tail_level=None)
+    if cfgv.get("seed", seed) != seed:
+        raise ConfigError(f"{args.config}: [verify].seed = {cfgv['seed']} differs from the run seed {seed}; cfc-tune "
+                          "derives the noise of every role from one seed ([tune].seed or --seed): drop [verify].seed")
+    settings = _tuner_settings(args, cfgt, seed, compile_)
+    _check_minibatch_steps(scenario, settings)
     weights = _settings(CostWeights, cfg.cost if cfg else {}, {}, "[cost]")
-    vflags = dict(paths=args.verify_paths, batch=args.verify_batch, level=args.level, confidence=args.confidence,
-                  seed=seed, brownian_bridge=True if args.bridge else None,
-                  allow_infeasible=True if args.allow_infeasible else None, compile=compile_)
-    verification = _settings(VerificationSettings, cfgv, vflags, "verification settings")
+    vflags = {"paths": args.verify_paths, "batch": args.verify_batch, "level": args.level,
+              "confidence": args.confidence, "seed": seed, "brownian_bridge": True if args.bridge else None,
+              "allow_infeasible": True if args.allow_infeasible else None, "compile": compile_}
+    verification = _settings(VerificationSettings, cfgv, vflags, "verification settings", _VERIFY_FLAGS)
     verification = dataclasses.replace(verification, t_final=scenario.t_final, dt=scenario.dt)
     if settings.allow_infeasible != verification.allow_infeasible:
         raise ConfigError("allow_infeasible differs between [tune] and [verify]; use --allow-infeasible")
     mode = args.start if args.start in START_MODES else "file"
-    if mode == "file":
-        start, _ = _load_gains_file(Path(args.start))
-    elif cfg is not None and cfg.start is not None:
-        start = cfg.start
-    elif scenario.paper_gains is not None:
-        start = scenario.paper_gains
-    else:
-        raise ConfigError("no start gains: the scenario has no paper gains; give [start] in the config or --start FILE")
-    tune_names = parse_tune(args.tune if args.tune is not None else (cfg.tune if cfg and cfg.tune else None))
+    start = _start_gains(args, cfg, scenario)
+    try:
+        tune_names = parse_tune(args.tune if args.tune is not None else (cfg.tune if cfg and cfg.tune else None))
+    except ParamError as exc:
+        raise ConfigError(f"--tune {args.tune}: {exc}" if args.tune is not None else str(exc)) from exc
     c_min = args.c_min if args.c_min is not None else (cfg.c_min if cfg and cfg.c_min is not None else 1.5)
+    if not (math.isfinite(c_min) and c_min >= 0):
+        raise ConfigError(f"--c-min {c_min:g}: give a finite floor >= 0 for c (the theory asks c_i > 3/2)")
     nominal = "paper" if start is scenario.paper_gains else "given"
     candidates: dict[str, Gains] = {}
     if mode == "gentle":
@@ -318,16 +452,32 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
                    scenario_info=info)
 
 
+def _resume_flag(job: TuneJob, mode: str | None) -> bool:
+    """run_job's resume for --resume MODE: 'on' always, 'auto' where a checkpoint exists, else never.
+
+    Resuming a folder first removes the temp files of writes that a kill cut short.
+    """
+    ckpt = Path(job.out) / "checkpoint.pt"
+    if mode == "on" and not ckpt.is_file():
+        raise RunError(f"--resume: {ckpt} does not exist; run without --resume (or with --resume auto) to start "
+                       "this job")
+    resume = mode == "on" or (mode == "auto" and ckpt.exists())
+    if resume:
+        remove_stale_temps(job.out)
+    return resume
+
+
 def tune_main(argv: list[str] | None = None) -> int:
     """Entry point of `cfc-tune`. Returns the exit code (0 verified, 3 not verified, 2 bad input, 130 Ctrl-C)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _tune_parser().parse_args(argv)
-    torch.set_num_threads(max(1, args.threads))
     try:
         job = _build_job(args, argv)
         check_feasible(job.scenario, job.scenario.t_final, job.settings.allow_infeasible)
+        resume = _resume_flag(job, args.resume)
     except (ValueError, SeedError) as exc:  # ConfigError, ParamError, CFCError, InfeasibleScenarioError ...
         return _fail(str(exc))
+    torch.set_num_threads(args.threads)
     s = job.settings
     _allow_recompiles(s.compile)
     bar = Progress(s.iterations, label="tune", enabled=not args.no_progress)
@@ -359,7 +509,7 @@ def tune_main(argv: list[str] | None = None) -> int:
         phase_bars[name].update(done)
 
     try:
-        res = run_job(job, resume=args.resume, progress=progress, phase_progress=phase)
+        res = run_job(job, resume=resume, progress=progress, phase_progress=phase)
     except TuningInterrupted as exc:
         bar.close()
         print(f"\ninterrupted after iteration {exc.iteration}; checkpoint saved to {exc.checkpoint}.\n"
@@ -373,7 +523,7 @@ def tune_main(argv: list[str] | None = None) -> int:
         print(f"\ninterrupted; {f'checkpoint at {ckpt}' if saved else 'nothing saved yet'}.\n"
               f"continue with: {_continue_with(argv, resume=saved)}", file=sys.stderr)
         return _interrupted()
-    except (RunError, ParamError, ConfigError) as exc:
+    except (RunError, ParamError, ConfigError, CheckpointError) as exc:
         return _fail(str(exc))
     payload = res.payload
     print(res.table)
@@ -415,42 +565,57 @@ def _verify_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_not_tuned_on(path: Path, meta: dict[str, Any], vs: VerificationSettings) -> None:
+    """Honesty check: the verification seeds must not be among those the gains were tuned on."""
+    seeds = meta.get("seeds")
+    tuned = seeds.get("tune") if isinstance(seeds, dict) else None
+    if tuned is None:
+        return
+    if not (isinstance(tuned, list) and len(tuned) == 2 and all(isinstance(v, int) for v in tuned)):
+        raise ConfigError(f"{path}: seeds.tune = {tuned!r}; expected [lo, hi] as cfc-tune writes it (or no seeds)")
+    lo, hi = tuned
+    clash = [s for s in vs.seeds() if lo <= s < hi]
+    if clash:
+        raise ConfigError(f"verification seeds {clash[:3]} were used for tuning these gains; use another --seed")
+
+
 def verify_main(argv: list[str] | None = None) -> int:
     """Entry point of `cfc-verify`. Returns 0 verified, 3 not verified, 2 bad input, 130 Ctrl-C."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _verify_parser().parse_args(argv)
-    torch.set_num_threads(max(1, args.threads))
     try:
+        _check_positive_int("--threads", args.threads)
+        if args.json is not None:
+            _check_json_target(args.json)
         cfg = load_config(args.config) if args.config else None
         scenario, _ = _resolve_scenario(args, cfg)
-        gains, meta = _load_gains_file(args.gains)
-        seed = args.seed if args.seed is not None else 0
-        flags = dict(paths=args.paths, batch=args.batch, level=args.level, confidence=args.confidence,
-                     dtype=args.dtype, seed=seed, brownian_bridge=True if args.bridge else None,
-                     early_stop=True if args.early_stop else None,
-                     allow_infeasible=True if args.allow_infeasible else None,
-                     compile=True if args.compile is None else args.compile)
-        vs = _settings(VerificationSettings, cfg.verify if cfg else {}, flags, "verification settings")
+        gains, meta = _load_gains_file(args.gains, scenario.n)
+        cfgv = dict(cfg.verify) if cfg else {}
+        seed = args.seed if args.seed is not None else cfgv.pop("seed", 0)
+        cfgv.pop("seed", None)
+        _check_seed(seed, "--seed" if args.seed is not None else "[verify].seed")
+        flags = {"paths": args.paths, "batch": args.batch, "level": args.level, "confidence": args.confidence,
+                 "dtype": args.dtype, "seed": seed, "brownian_bridge": True if args.bridge else None,
+                 "early_stop": True if args.early_stop else None,
+                 "allow_infeasible": True if args.allow_infeasible else None,
+                 "compile": True if args.compile is None else args.compile}
+        vs = _settings(VerificationSettings, cfgv, flags, "verification settings",
+                       {"paths": "--paths", "batch": "--batch", "level": "--level", "confidence": "--confidence"})
         vs = dataclasses.replace(vs, t_final=scenario.t_final, dt=scenario.dt)
-        # Honesty check: these seeds must not be among the ones the gains were tuned on.
-        tuned = (meta.get("seeds") or {}).get("tune") if isinstance(meta.get("seeds"), dict) else None
-        if tuned:
-            lo, hi = tuned
-            clash = [s for s in vs.seeds() if lo <= s < hi]
-            if clash:
-                raise ConfigError(f"verification seeds {clash[:3]} were used for tuning these gains; use another --seed")
+        _check_not_tuned_on(args.gains, meta, vs)
         file_scenario = meta.get("scenario", {}).get("name") if isinstance(meta.get("scenario"), dict) else None
         if file_scenario and file_scenario != scenario.name:
             print(f"note: {args.gains} was made for scenario {file_scenario!r}; verifying on {scenario.name!r}",
                   file=sys.stderr)
         check_feasible(scenario, scenario.t_final, vs.allow_infeasible)
+        if args.compare_paper and scenario.paper_gains is None:
+            raise ConfigError(f"--compare-paper: scenario {scenario.name!r} has no paper gains")
     except (ValueError, SeedError) as exc:
         return _fail(str(exc))
+    torch.set_num_threads(args.threads)
     _allow_recompiles(vs.compile)
     cands = {"gains": gains}
     if args.compare_paper:
-        if scenario.paper_gains is None:
-            return _fail(f"--compare-paper: scenario {scenario.name!r} has no paper gains")
         cands["paper"] = scenario.paper_gains
     bar = Progress(vs.paths, label="verify", enabled=not args.no_progress)
     print(f"cfc-verify: {args.gains} on {scenario.name}, {vs.paths} paths of {scenario.t_final:g} s "

@@ -1,7 +1,9 @@
 """TOML configuration: a scenario (a preset or your own plant) and the tuner's settings.
 
 Read with `load_config(path)`. Every section is optional; unknown keys are errors (typos
-would otherwise be silently ignored). Errors name the file, the key, the value and a fix.
+would otherwise be silently ignored), and so are values of the wrong type (a string where a
+number belongs, a number where true/false belongs). Every value is checked when the file is
+read, before anything runs; errors name the file, the key, the value and a fix.
 
     [scenario]                     # either a preset ...
     preset = "paper-example-2"
@@ -54,12 +56,14 @@ would otherwise be silently ignored). Errors name the file, the key, the value a
     iterations = 40
     paths = 128
     horizon = 5.0
+    patience = 0                   # 0: never stop early (as --patience 0); check_tail_level = 0: no tail rule
 
     [box]                          # search box of gain - floor, per gain: [lo, hi]
     gamma = [1e-2, 1e6]
 
     [cost]                         # CostWeights names
-    [verify]                       # VerificationSettings names (paths, batch, level, confidence, ...)
+    [verify]                       # VerificationSettings names (paths, batch, level, confidence, ...);
+                                   # the horizon and step are the scenario's (t_final, dt not allowed here)
     [baseline]
     random_search = 100            # candidates of the random-search baseline (0: none)
 """
@@ -81,8 +85,6 @@ if sys.version_info >= (3, 11):
 else:  # Python 3.10: the same parser, as the tomli package (a dependency there)
     import tomli as tomllib
 
-import torch
-
 import cfc_torch
 from cfc_torch import (
     ControllerOptions,
@@ -96,10 +98,12 @@ from cfc_torch import (
     Scenario,
     SumOfSines,
 )
+from cfc_torch.filters import CommandFilter
 
 from .cost import CostWeights
 from .optimise import TunerSettings
-from .params import GAIN_NAMES
+from .params import GAIN_NAMES, ParamError, parse_tune
+from .seeds import SeedError, role_range
 from .verify import VerificationSettings
 
 __all__ = ["Config", "ConfigError", "import_callable", "load_config", "parse_config", "preset_scenario"]
@@ -140,10 +144,61 @@ def _err(where: str, key: str, value: Any, fix: str) -> ConfigError:
     return ConfigError(f"{where}: {key} = {value!r}: {fix}")
 
 
-def _check_keys(where: str, table: dict[str, Any], section: str, allowed: set[str]) -> None:
+def _table(where: str, value: Any, section: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise _err(where, f"[{section}]", value, f"give a table ([{section}] with keys, or {{ key = value }})")
+    return value
+
+
+def _check_keys(where: str, table: Any, section: str, allowed: set[str]) -> dict[str, Any]:
+    table = _table(where, table, section)
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise ConfigError(f"{where}: [{section}] has unknown key(s) {unknown}; allowed: {', '.join(sorted(allowed))}")
+    return table
+
+
+def _number(where: str, key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _err(where, key, value, "give a finite number")
+    return float(value)
+
+
+def _int(where: str, key: str, value: Any, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or (minimum is not None and value < minimum):
+        raise _err(where, key, value, "give an integer" + (f" >= {minimum}" if minimum is not None else ""))
+    return value
+
+
+def _bool(where: str, key: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise _err(where, key, value, "give true or false")
+    return value
+
+
+def _str(where: str, key: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise _err(where, key, value, "give a string (in quotes)")
+    return value
+
+
+def _typed(where: str, key: str, value: Any, annotation: str) -> Any:
+    """A settings value against its dataclass field's annotation (int, float, bool, str, tuple[str, ...])."""
+    kind = annotation.split("|")[0].strip()
+    if kind == "int":
+        return _int(where, key, value)
+    if kind == "float":
+        return _number(where, key, value)
+    if kind == "bool":
+        return _bool(where, key, value)
+    if kind == "str":
+        return _str(where, key, value)
+    if kind.startswith("tuple[str"):
+        items = [value] if isinstance(value, str) else value
+        if not (isinstance(items, list) and all(isinstance(v, str) for v in items)):
+            raise _err(where, key, value, 'give a list of strings, e.g. ["zeta", "zeta_m"] (or [] for none)')
+        return tuple(items)
+    return value
 
 
 def import_callable(spec: str, *, base: Path | None = None, where: str = "config", key: str = "callable"):
@@ -177,7 +232,7 @@ def import_callable(spec: str, *, base: Path | None = None, where: str = "config
             module = importlib.import_module(mod_name)
     except ConfigError:
         raise
-    except Exception as exc:  # a user module: report what failed
+    except (Exception, SystemExit) as exc:  # a user module: report what failed (sys.exit at import included)
         raise _err(where, key, spec, f"importing {mod_name!r} failed ({type(exc).__name__}: {exc}); check the module "
                    "path (is the package installed or on PYTHONPATH?)") from exc
     fn = getattr(module, attr, None)
@@ -246,11 +301,12 @@ def _sines(where: str, section: str, table: Any, n: int) -> SumOfSines:
         raise ConfigError(f"{where}: [{section}]: {exc}") from exc
 
 
-def preset_scenario(name: str, options: dict[str, Any] | None = None, *, where: str = "--preset") -> Scenario:
+def preset_scenario(name: str, options: dict[str, Any] | None = None, *, where: str = "--preset",
+                    key: str = "preset") -> Scenario:
     """A preset by CLI name (cfc_torch.presets.PRESETS), with keyword options."""
     presets = cfc_torch.presets.PRESETS
-    if name not in presets:
-        raise _err(where, "preset", name, f"choose one of {', '.join(sorted(presets))}")
+    if not isinstance(name, str) or name not in presets:
+        raise _err(where, key, name, f"choose one of {', '.join(sorted(presets))}")
     fn = presets[name]
     options = dict(options or {})
     params = inspect.signature(fn).parameters
@@ -258,125 +314,183 @@ def preset_scenario(name: str, options: dict[str, Any] | None = None, *, where: 
     if bad:
         raise _err(where, "preset_options", options,
                    f"{name} takes {', '.join(params) or 'no options'}; unknown {bad}")
+    for opt, value in options.items():
+        _number(where, f"preset_options.{opt}", value)  # the presets' options are numbers
     try:
         return fn(**options)
     except (TypeError, ValueError) as exc:
         raise _err(where, "preset_options", options, str(exc)) from exc
 
 
-def _scenario(where: str, table: dict[str, Any], base: Path) -> Scenario:
-    overrides = {"t_final", "dt", "name", "allow_infeasible"}
-    if "preset" in table:
-        _check_keys(where, table, "scenario", {"preset", "preset_options"} | overrides)
-        opts = table.get("preset_options", {})
-        if not isinstance(opts, dict):
-            raise _err(where, "[scenario].preset_options", opts, "give a table, e.g. { kc3_offset = 4.5 }")
-        sc = preset_scenario(table["preset"], opts, where=where)
-        kw = {k: table[k] for k in overrides if k in table}
-        try:
-            return dataclasses.replace(sc, **kw) if kw else sc
-        except cfc_torch.CFCError as exc:
-            raise ConfigError(f"{where}: [scenario]: {exc}") from exc
-    allowed = {"plant", "reference", "kc", "kb", "dead_zone", "initial", "options", "filter", "filter_tau"} | overrides
-    _check_keys(where, table, "scenario", allowed)
-    for key in ("plant", "reference", "kc", "kb", "dead_zone", "initial"):
-        if key not in table:
-            raise ConfigError(f"{where}: [scenario] needs [scenario.{key}] (or preset = \"paper-example-1\")")
-    pl = table["plant"]
-    _check_keys(where, pl, "scenario.plant", {"drift", "diffusion", "n", "r", "name"})
+_OVERRIDES = {"t_final": _number, "dt": _number, "name": _str, "allow_infeasible": _bool}
+
+
+def _overrides(where: str, table: dict[str, Any]) -> dict[str, Any]:
+    """[scenario] t_final, dt, name, allow_infeasible, type-checked (Scenario checks the values)."""
+    return {k: check(where, f"[scenario].{k}", table[k]) for k, check in _OVERRIDES.items() if k in table}
+
+
+def _plant(where: str, table: Any, base: Path, scenario_name: str) -> Plant:
+    pl = _check_keys(where, table, "scenario.plant", {"drift", "diffusion", "n", "r", "name"})
     for key in ("drift", "diffusion", "n"):
         if key not in pl:
             raise ConfigError(f"{where}: [scenario.plant] needs {key}")
     n = pl["n"]
     if not (isinstance(n, int) and not isinstance(n, bool) and n >= 2):
         raise _err(where, "[scenario.plant].n", n, "give the number of states, an int >= 2")
+    r = _int(where, "[scenario.plant].r", pl.get("r", 1), minimum=1)
+    name = _str(where, "[scenario.plant].name", pl.get("name", scenario_name))
+    drift = import_callable(pl["drift"], base=base, where=where, key="[scenario.plant].drift")
+    diffusion = import_callable(pl["diffusion"], base=base, where=where, key="[scenario.plant].diffusion")
     try:
-        plant = Plant(
-            drift=import_callable(pl["drift"], base=base, where=where, key="[scenario.plant].drift"),
-            diffusion=import_callable(pl["diffusion"], base=base, where=where, key="[scenario.plant].diffusion"),
-            n=n, r=pl.get("r", 1), name=pl.get("name", table.get("name", "plant")),
-        )
+        return Plant(drift=drift, diffusion=diffusion, n=n, r=r, name=name)
     except cfc_torch.CFCError as exc:
         raise ConfigError(f"{where}: [scenario.plant]: {exc}") from exc
-    dz = table["dead_zone"]
-    _check_keys(where, dz, "scenario.dead_zone", {"c_r", "c_l", "m_r", "m_l"})
-    ini = table["initial"]
-    _check_keys(where, ini, "scenario.initial", {"x", "theta", "r", "w", "zeta2"})
+
+
+def _dead_zone(where: str, table: Any) -> DeadZone:
+    dz = _check_keys(where, table, "scenario.dead_zone", {"c_r", "c_l", "m_r", "m_l"})
+    missing = [k for k in ("c_r", "c_l", "m_r", "m_l") if k not in dz]
+    if missing:
+        raise ConfigError(f"{where}: [scenario.dead_zone] lacks {missing}; eq. (2) needs c_r, c_l, m_r and m_l")
+    return DeadZone(**{k: _number(where, f"[scenario.dead_zone].{k}", v) for k, v in dz.items()})
+
+
+def _filter(where: str, table: dict[str, Any]) -> CommandFilter:
+    filt = table.get("filter", "levant")
+    filters = {"levant": LevantFilter, "implicit": ImplicitLevantFilter, "first-order": FirstOrderFilter}
+    if not isinstance(filt, str) or filt not in filters:
+        raise _err(where, "[scenario].filter", filt, f"choose one of {', '.join(filters)}")
+    if "filter_tau" in table and filt != "first-order":
+        raise _err(where, "[scenario].filter_tau", table["filter_tau"], 'it applies to filter = "first-order" only; '
+                   "drop it or set that filter")
+    if filt == "first-order":
+        return FirstOrderFilter(tau=_number(where, "[scenario].filter_tau", table.get("filter_tau", 0.02)))
+    return filters[filt]()
+
+
+def _options(where: str, table: Any) -> ControllerOptions:
+    opts = _check_keys(where, table, "scenario.options", {"kb_rate_sign", "m_hat"})
+    return ControllerOptions(**{k: _number(where, f"[scenario.options].{k}", v) for k, v in opts.items()})
+
+
+def _custom_scenario(where: str, table: dict[str, Any], base: Path) -> Scenario:
+    allowed = {"plant", "reference", "kc", "kb", "dead_zone", "initial", "options", "filter", "filter_tau",
+               *_OVERRIDES}
+    _check_keys(where, table, "scenario", allowed)
+    for key in ("plant", "reference", "kc", "kb", "dead_zone", "initial"):
+        if key not in table:
+            raise ConfigError(f"{where}: [scenario] needs [scenario.{key}] (or preset = \"paper-example-1\")")
+    kw = _overrides(where, table)
+    plant = _plant(where, table["plant"], base, kw.get("name", "plant"))
+    n = plant.n
+    ini = _check_keys(where, table["initial"], "scenario.initial", {"x", "theta", "r", "w", "zeta2"})
     for key in ("x", "theta", "r"):
         if key not in ini:
             raise ConfigError(f"{where}: [scenario.initial] needs {key} ({n} values)")
-    filt = table.get("filter", "levant")
-    filters = {"levant": LevantFilter, "implicit": ImplicitLevantFilter, "first-order": FirstOrderFilter}
-    if filt not in filters:
-        raise _err(where, "[scenario].filter", filt, f"choose one of {', '.join(filters)}")
-    opts = table.get("options", {})
-    _check_keys(where, opts, "scenario.options", {"kb_rate_sign", "m_hat"})
+    initial = InitialState(**{k: _floats(where, f"[scenario.initial].{k}", v, n=n - 1 if k in ("w", "zeta2") else n)
+                              for k, v in ini.items()})
     try:
-        kw: dict[str, Any] = dict(
+        return Scenario(
             plant=plant,
             reference=_sines(where, "scenario.reference", table["reference"], 1),
             kc=_sines(where, "scenario.kc", table["kc"], n),
             kb=_sines(where, "scenario.kb", table["kb"], n),
-            dead_zone=DeadZone(**{k: float(v) for k, v in dz.items()}) if len(dz) == 4 else None,
-            initial=InitialState(**{k: _floats(where, f"[scenario.initial].{k}", v,
-                                               n=n - 1 if k in ("w", "zeta2") else n) for k, v in ini.items()}),
-            command_filter=(FirstOrderFilter(tau=float(table.get("filter_tau", 0.02))) if filt == "first-order"
-                            else filters[filt]()),
-            options=ControllerOptions(**opts),
-            name=table.get("name", "custom"),
+            dead_zone=_dead_zone(where, table["dead_zone"]),
+            initial=initial,
+            command_filter=_filter(where, table),
+            options=_options(where, table.get("options", {})),
+            **{"name": "custom", **kw},
         )
-        if kw["dead_zone"] is None:
-            raise ConfigError(f"{where}: [scenario.dead_zone] needs c_r, c_l, m_r and m_l")
-        for key in ("t_final", "dt", "allow_infeasible"):
-            if key in table:
-                kw[key] = table[key]
-        return Scenario(**kw)
     except cfc_torch.CFCError as exc:
         raise ConfigError(f"{where}: [scenario]: {exc}") from exc
-    except TypeError as exc:
+
+
+def _scenario(where: str, table: Any, base: Path) -> Scenario:
+    table = _table(where, table, "scenario")
+    if "preset" not in table:
+        return _custom_scenario(where, table, base)
+    _check_keys(where, table, "scenario", {"preset", "preset_options"} | set(_OVERRIDES))
+    opts = table.get("preset_options", {})
+    if not isinstance(opts, dict):
+        raise _err(where, "[scenario].preset_options", opts, "give a table, e.g. { kc3_offset = 4.5 }")
+    sc = preset_scenario(table["preset"], opts, where=where, key="[scenario].preset")
+    kw = _overrides(where, table)
+    try:
+        return dataclasses.replace(sc, **kw) if kw else sc
+    except cfc_torch.CFCError as exc:
         raise ConfigError(f"{where}: [scenario]: {exc}") from exc
 
 
-def _gains(where: str, table: dict[str, Any]) -> Gains:
-    _check_keys(where, table, "start", {"c", "a", "gamma", "sigma", "zeta", "zeta_m"})
+def _gains(where: str, table: Any) -> Gains:
+    table = _check_keys(where, table, "start", {"c", "a", "gamma", "sigma", "zeta", "zeta_m"})
     missing = [k for k in ("c", "a", "gamma", "sigma", "zeta") if k not in table]
     if missing:
         raise ConfigError(f"{where}: [start] lacks {missing}; give c, a, gamma, sigma, zeta (zeta_m optional)")
     try:
-        return Gains(**{k: torch.tensor(v, dtype=torch.float64) for k, v in table.items()})
-    except (cfc_torch.CFCError, TypeError, RuntimeError) as exc:
+        gains = Gains.from_dict(table)
+        population = gains.population
+    except cfc_torch.CFCError as exc:
         raise ConfigError(f"{where}: [start]: {exc}") from exc
+    if population is not None:
+        raise ConfigError(f"{where}: [start] gives {population} candidates (lists of lists, or a list for zeta); "
+                          "give one set of gains: a number or one list of n numbers per gain")
+    return gains
 
 
-def _settings_table(where: str, table: Any, section: str, cls: type, extra: set[str] = frozenset()) -> dict[str, Any]:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: [{section}] must be a table")
-    names = {f.name for f in dataclasses.fields(cls)} | set(extra)
-    _check_keys(where, table, section, names)
-    return dict(table)
+# Settings that a TOML file cannot set to None (TOML has no null): 0 means None, as on the command line.
+_ZERO_IS_NONE = {"patience", "check_tail_level"}
+# [verify] keys the commands set from elsewhere: the horizon and step are the scenario's.
+_NOT_IN_VERIFY = {"t_final": "[scenario].t_final (or --horizon)", "dt": "[scenario].dt (or --dt)"}
 
 
-def parse_config(data: dict[str, Any], *, where: str = "config", base: Path | None = None) -> Config:
-    """A parsed TOML document -> Config (see the module docstring for the keys)."""
-    base = Path(".") if base is None else base
-    _check_keys(where, data, "top level", {"scenario", "start", "tune", "box", "cost", "verify", "baseline"})
-    cfg = Config(path=where)
-    if "scenario" in data:
-        cfg.scenario = _scenario(where, data["scenario"], base)
-    if "start" in data:
-        cfg.start = _gains(where, data["start"])
-    tune = _settings_table(where, data.get("tune", {}), "tune", TunerSettings, {"gains", "c_min"})
+def _settings_table(where: str, table: Any, section: str, cls: type, extra: frozenset[str] = frozenset()
+                    ) -> dict[str, Any]:
+    """A settings section, type-checked key by key and validated by constructing `cls` from it."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    table = dict(_check_keys(where, table, section, set(fields) | set(extra)))
+    out = {}
+    for key, value in table.items():
+        if key in extra:
+            out[key] = value
+            continue
+        value = _typed(where, f"[{section}].{key}", value, str(fields[key].type))
+        out[key] = None if key in _ZERO_IS_NONE and value == 0 else value
+    try:
+        cls(**{k: v for k, v in out.items() if k not in extra})
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{where}: [{section}]: {exc}") from exc
+    return out
+
+
+def _tune_table(where: str, data: dict[str, Any], cfg: Config) -> None:
+    tune = _settings_table(where, data.get("tune", {}), "tune", TunerSettings, frozenset({"gains", "c_min"}))
+    if "seed" in tune:
+        try:
+            role_range(tune["seed"], "tune")
+        except SeedError as exc:
+            raise ConfigError(f"{where}: [tune].seed: {exc}") from exc
     if "gains" in tune:
         g = tune.pop("gains")
-        cfg.tune = [g] if isinstance(g, str) else list(g)
+        names = [g] if isinstance(g, str) else g
+        if not (isinstance(names, list) and all(isinstance(v, str) for v in names)):
+            raise _err(where, "[tune].gains", g,
+                       f'give a list of gain names, e.g. ["c", "zeta"] (from {", ".join(GAIN_NAMES)})')
+        try:
+            parse_tune(names)
+        except ParamError as exc:
+            raise ConfigError(f"{where}: [tune].gains: {exc}") from exc
+        cfg.tune = list(names)
     if "c_min" in tune:
-        cfg.c_min = tune.pop("c_min")
+        c_min = _number(where, "[tune].c_min", tune.pop("c_min"))
+        if c_min < 0:
+            raise _err(where, "[tune].c_min", c_min, "give a floor >= 0 (the theory asks c_i > 3/2)")
+        cfg.c_min = c_min
     cfg.tuner = tune
-    cfg.cost = _settings_table(where, data.get("cost", {}), "cost", CostWeights)
-    cfg.verify = _settings_table(where, data.get("verify", {}), "verify", VerificationSettings)
-    box = data.get("box", {})
-    if not isinstance(box, dict):
-        raise ConfigError(f"{where}: [box] must be a table of gain = [lo, hi]")
+
+
+def _box(where: str, box: Any) -> dict[str, Any]:
+    box = _table(where, box, "box")
     for name, lohi in box.items():
         if name not in GAIN_NAMES:
             raise _err(where, f"[box].{name}", lohi, f"unknown gain; choose from {', '.join(GAIN_NAMES)}")
@@ -385,9 +499,31 @@ def parse_config(data: dict[str, Any], *, where: str = "config", base: Path | No
               and 0 < lohi[0] < lohi[1] < math.inf)
         if not ok:
             raise _err(where, f"[box].{name}", lohi, "give [lo, hi] with 0 < lo < hi (bounds on gain - floor)")
-    cfg.box = dict(box)
-    baseline = data.get("baseline", {})
-    _check_keys(where, baseline, "baseline", {"random_search"})
+    return dict(box)
+
+
+def parse_config(data: dict[str, Any], *, where: str = "config", base: Path | None = None) -> Config:
+    """A parsed TOML document -> Config (see the module docstring for the keys).
+
+    Every value is checked here, before anything runs: a bad one raises ConfigError naming
+    the file, the key, the value and the fix.
+    """
+    base = Path(".") if base is None else base
+    data = _check_keys(where, data, "top level", {"scenario", "start", "tune", "box", "cost", "verify", "baseline"})
+    cfg = Config(path=where)
+    if "scenario" in data:
+        cfg.scenario = _scenario(where, data["scenario"], base)
+    if "start" in data:
+        cfg.start = _gains(where, data["start"])
+    _tune_table(where, data, cfg)
+    cfg.cost = _settings_table(where, data.get("cost", {}), "cost", CostWeights)
+    cfg.verify = _settings_table(where, data.get("verify", {}), "verify", VerificationSettings)
+    for key, instead in _NOT_IN_VERIFY.items():
+        if key in cfg.verify:
+            raise _err(where, f"[verify].{key}", cfg.verify[key], f"verification runs on the scenario's horizon and "
+                       f"step; set {instead}")
+    cfg.box = _box(where, data.get("box", {}))
+    baseline = _check_keys(where, data.get("baseline", {}), "baseline", {"random_search"})
     if "random_search" in baseline:
         rs = baseline["random_search"]
         if not (isinstance(rs, int) and not isinstance(rs, bool) and rs >= 0):
@@ -404,6 +540,9 @@ def load_config(path: str | Path) -> Config:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{where}: cannot read the config file ({exc.strerror}); check the path") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{where}: not a text file in UTF-8 ({exc.reason} at byte {exc.start}); "
+                          "give a TOML file") from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
