@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The README's main job: set-up (idempotent), then autotune paper example 1 and print the
 # table of tuned against paper gains (and a 100-candidate random search on the same budget)
-# on the same held-out noise. Extra args go to cfc-tune
-# (e.g. --resume after a Ctrl-C). Results: runs/paper-example-1/.
+# on the same held-out noise. Results: runs/paper-example-1/. Extra args go to cfc-tune.
+# `--resume auto` continues the run in $OUT after a Ctrl-C or a kill when its checkpoint is of
+# this same job, starts afresh where there is none, and refuses (exit 2, naming what differs)
+# a checkpoint of another job, e.g. one made with other settings: pick another OUT=... then.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 OUT=${OUT:-runs/paper-example-1}
-args=(--preset paper-example-1 --random-search 100 --verify-paths 12000 --out "$OUT")
-if [ -e "$OUT/checkpoint.pt" ] && [[ " $* " != *" --resume "* ]]; then args+=(--resume); fi
-exec cfc-tune "${args[@]}" "$@"
+exec cfc-tune --preset paper-example-1 --random-search 100 --verify-paths 12000 --out "$OUT" --resume auto "$@"

@@ -453,18 +453,12 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
 
 
 def _resume_flag(job: TuneJob, mode: str | None) -> bool:
-    """run_job's resume for --resume MODE: 'on' always, 'auto' where a checkpoint exists, else never.
-
-    Resuming a folder first removes the temp files of writes that a kill cut short.
-    """
+    """run_job's resume for --resume MODE: 'on' always, 'auto' where a checkpoint exists, else never."""
     ckpt = Path(job.out) / "checkpoint.pt"
     if mode == "on" and not ckpt.is_file():
         raise RunError(f"--resume: {ckpt} does not exist; run without --resume (or with --resume auto) to start "
                        "this job")
-    resume = mode == "on" or (mode == "auto" and ckpt.exists())
-    if resume:
-        remove_stale_temps(job.out)
-    return resume
+    return mode == "on" or (mode == "auto" and ckpt.exists())
 
 
 def tune_main(argv: list[str] | None = None) -> int:
@@ -478,6 +472,7 @@ def tune_main(argv: list[str] | None = None) -> int:
     except (ValueError, SeedError) as exc:  # ConfigError, ParamError, CFCError, InfeasibleScenarioError ...
         return _fail(str(exc))
     torch.set_num_threads(args.threads)
+    remove_stale_temps(job.out)  # temp files of writes that a kill cut short
     s = job.settings
     _allow_recompiles(s.compile)
     bar = Progress(s.iterations, label="tune", enabled=not args.no_progress)

@@ -71,6 +71,7 @@ read, before anything runs; errors name the file, the key, the value and a fix.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib
 import importlib.util
 import inspect
@@ -221,7 +222,9 @@ def import_callable(spec: str, *, base: Path | None = None, where: str = "config
                 file = base / file
             if not file.is_file():
                 raise _err(where, key, spec, f"the file {file} does not exist; give a path relative to the config file")
-            name = f"_cfc_config_{file.stem}_{abs(hash(str(file.resolve())))}"
+            # a name fixed by the file's path (str hash() differs between processes): the same in a resumed run
+            digest = hashlib.sha256(str(file.resolve()).encode("utf-8")).hexdigest()[:16]
+            name = f"_cfc_config_{file.stem}_{digest}"
             module = sys.modules.get(name)
             if module is None:
                 loader_spec = importlib.util.spec_from_file_location(name, file)

@@ -29,6 +29,8 @@ from cfc_torch.gains import default_zeta_m
 
 from . import __version__
 from .cost import CostWeights
+from .fingerprint import content as scenario_content
+from .fingerprint import describe_differences
 from .io import atomic_write_text, jsonable, load_checkpoint, save_checkpoint, write_csv, write_json
 from .optimise import (
     FinalOutcome,
@@ -110,9 +112,14 @@ class TuneJob:
     scenario_info: dict[str, Any] = field(default_factory=dict)
 
     def fingerprint(self) -> dict[str, Any]:
-        """What must match for --resume to continue this job."""
+        """What must match for --resume to continue this job: everything the result depends on.
+
+        The scenario by content (tuning.fingerprint: signals, dead zone, initial state, options,
+        filter, fuzzy basis, horizon and step, the plant's functions by source), the settings,
+        the gain space, the start (candidates) and the reference gains of the table.
+        """
         return {
-            "scenario": self.scenario.name,
+            "scenario": scenario_content(self.scenario),
             "settings": self.settings.to_dict(),
             "weights": self.weights.to_dict(),
             "verification": dataclasses.asdict(self.verification),
@@ -122,6 +129,7 @@ class TuneJob:
             "start": gains_payload(self.space.start),
             "random_search": self.random_search,
             "start_candidates": {k: gains_payload(v) for k, v in self.start_candidates.items()},
+            "references": {k: gains_payload(v) for k, v in self.references.items()},
         }
 
 
@@ -152,11 +160,10 @@ def run_job(
             raise RunError(f"--resume: {ckpt_path} does not exist; run without --resume to start this job")
         ckpt = load_checkpoint(ckpt_path)
         if ckpt.get("job") != fp:
-            old = ckpt.get("job", {})
-            diff = sorted(k for k in fp if old.get(k) != fp[k])
             raise RunError(
-                f"--resume: {ckpt_path} belongs to another job (differs in {', '.join(diff) or 'format'}); "
-                "resume with the original command line, or pick a new --out"
+                f"--resume: {ckpt_path} belongs to another job; it differs in "
+                f"{describe_differences(ckpt.get('job'), fp) or 'its format'} (checkpoint -> this command). "
+                "Resume with the original scenario, plant and settings, or pick a new --out"
             )
     else:
         if ckpt_path.exists():
