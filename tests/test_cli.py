@@ -83,17 +83,136 @@ def test_tune_exit_0_when_verified(tmp_path, safe_gains, capsys):
     assert "VERIFIED" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("extra,message", [
-    (["--iterations", "-1"], "iterations"),
-    (["--tune", "c,kappa"], "unknown gain"),
+@pytest.fixture
+def no_simulation(monkeypatch):
+    """Bad input must be answered before any simulation starts."""
+    import cfc_torch
+
+    def simulate(*args, **kwargs):
+        raise AssertionError("a simulation started before the bad input was answered")
+
+    monkeypatch.setattr(cfc_torch, "simulate", simulate)
+
+
+_BAD_TUNE_FLAGS = [
+    (["--iterations", "-1"], "--iterations -1"),
+    (["--tune", "c,kappa"], "--tune c,kappa: .*unknown gain"),
     (["--config", "no/such/file.toml"], "cannot read"),
     (["--horizon", "0.15", "--dt", "0.1"], "whole number of steps"),
-    (["--level", "2"], "level"),
-])
-def test_tune_bad_input_exits_2(tmp_path, capsys, extra, message):
+    (["--level", "2"], "--level 2.0: .*level"),
+    *[([flag, value], f"{flag} {value}") for flag in ("--horizon", "--dt") for value in ("0", "-1", "nan", "inf")],
+    *[([flag, value], f"{flag} {value}") for flag in ("--lr", "--tune-horizon", "--grad-clip", "--fd-step",
+                                                      "--level", "--confidence") for value in ("0.0", "-1.0", "nan")],
+    *[([flag, "-1"], f"{flag} -1") for flag in ("--paths", "--check-paths", "--check-every", "--verify-paths",
+                                                 "--verify-batch", "--grad-checkpoint", "--patience",
+                                                 "--random-search", "--threads")],
+    (["--threads", "0"], "--threads 0: give an integer >= 1"),
+    (["--check-tail-level", "nan"], "--check-tail-level nan"),
+    (["--c-min", "nan"], "--c-min nan"),
+    (["--seed", "-1"], "--seed: seed = -1"),
+    (["--seed", str(2**40)], f"--seed: seed = {2**40}; give an int in"),
+    (["--zeroth-order", "kappa"], "--zeroth-order kappa: .*unknown gain"),
+    (["--horizon", "30", "--tune-horizon", "10", "--dt", "0.003"], "minibatch horizon 10 s .* not a whole number"),
+]
+
+
+@pytest.mark.parametrize("extra,message", _BAD_TUNE_FLAGS, ids=lambda v: " ".join(v) if isinstance(v, list) else "")
+def test_tune_bad_input_exits_2(tmp_path, capsys, no_simulation, extra, message):
+    import re
+
     rc = cli.tune_main([*TINY, "--out", str(tmp_path / "run"), *extra])
-    assert rc == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.startswith("error: ") and re.search(message, err), err
+    assert not (tmp_path / "run").exists(), "bad input must be refused before the output folder is made"
+
+
+def _gains_json(**override):
+    g = {"c": [2.0] * 3, "a": [2.0] * 3, "gamma": [1.0] * 3, "sigma": [0.1] * 3, "zeta": 20.0}
+    g.update(override)
+    return json.dumps(g)
+
+
+@pytest.mark.parametrize("content,message", [
+    (_gains_json(c=[2.0, 2.0]), "has 2 channels, but the scenario has n = 3"),
+    (_gains_json(c=[[2.0] * 3, [2.1] * 3]), "holds 2 candidates"),
+    (_gains_json(a=-1.0), "Gains.a = .*entries <= 0"),
+    (_gains_json(sigma="0.1"), "gains sigma = '0.1'; give a number"),
+    (_gains_json(zeta=None), "gains zeta = None"),
+    (_gains_json(c=[2.0, [2.0], 2.0]), "not numeric"),
+    ('{"c": [2, 2, 2], "a": 2, "gamma": 1, "sigma": 0.1, "zeta": NaN}', "non-finite"),
+    ("[1, 2, 3]", "must be an object"),
+    (b"\xff\xfe{", "not a text file in UTF-8"),
+    (None, "cannot read the gains file \\(Is a directory\\)"),
+])
+def test_bad_gains_files_exit_2(tmp_path, capsys, no_simulation, content, message):
+    import re
+
+    path = tmp_path / "g.json"
+    if content is None:
+        path.mkdir()
+    elif isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text(content)
+    for main, args in ((cli.tune_main, [*TINY, "--start", str(path), "--out", str(tmp_path / "run")]),
+                       (cli.verify_main, [str(path), "--preset", "paper-example-1", "--no-progress"])):
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {path}") and re.search(message, err), err
+
+
+def test_bad_output_paths_exit_2(tmp_path, capsys, no_simulation, safe_gains):
+    existing = tmp_path / "a-file"
+    existing.write_text("not a folder")
+    cases = [
+        (cli.tune_main, [*TINY, "--out", str(existing)], "--out .*a-file: an existing file, not a folder"),
+        (cli.tune_main, [*TINY, "--out", str(existing / "sub")], "a-file is a file, so no folder can be made"),
+        (cli.verify_main, [str(safe_gains), "--preset", "paper-example-1", "--json", str(tmp_path)],
+         "--json .*: an existing folder; give a file name"),
+        (cli.verify_main, [str(safe_gains), "--preset", "paper-example-1", "--json", str(existing / "v.json")],
+         "a-file is a file"),
+    ]
+    if Path("/proc/self").is_dir():  # a folder no one can create files in, even root
+        cases.append((cli.tune_main, [*TINY, "--out", "/proc/cfc-run"], "--out /proc/cfc-run: cannot write in /proc"))
+    import re
+
+    for main, args, message in cases:
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert re.search(message, err), err
+    assert existing.read_text() == "not a folder"
+
+
+def test_an_unreadable_checkpoint_exits_2(tmp_path, capsys, no_simulation):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "checkpoint.pt").write_bytes(b"\x00" * 10)
+    for mode in (["--resume"], ["--resume", "auto"]):
+        assert cli.tune_main([*TINY, "--out", str(out), *mode]) == 2
+        assert "checkpoint.pt is not a readable checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--paths", "0"], "--paths 0"),
+    (["--batch", "-1"], "--batch -1"),
+    (["--level", "nan"], "--level nan"),
+    (["--confidence", "1"], "--confidence 1.0"),
+    (["--seed", "-3"], "--seed: seed = -3"),
+    (["--threads", "0"], "--threads 0"),
+    (["--horizon", "nan"], "--horizon nan"),
+])
+def test_verify_bad_flags_exit_2(tmp_path, capsys, no_simulation, safe_gains, extra, message):
+    assert cli.verify_main([str(safe_gains), "--preset", "paper-example-1", "--no-progress", *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err, err
+
+
+def test_malformed_tuning_seeds_in_a_gains_file_exit_2(tmp_path, capsys, no_simulation, safe_gains):
+    bad = tmp_path / "bad-seeds.json"
+    bad.write_text(json.dumps({"gains": json.loads(safe_gains.read_text()), "seeds": {"tune": "0..100"}}))
+    assert cli.verify_main([str(bad), "--preset", "paper-example-1", "--no-progress"]) == 2
+    assert "seeds.tune = '0..100'; expected [lo, hi]" in capsys.readouterr().err
 
 
 def test_tune_refuses_the_printed_example_2(tmp_path, capsys):
@@ -115,7 +234,8 @@ def test_argparse_errors_exit_2(tmp_path):
 def test_out_folder_rules(tmp_path, capsys):
     out = tmp_path / "run"
     assert cli.tune_main([*TINY, "--out", str(out), "--resume"]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert "does not exist; run without --resume (or with --resume auto)" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_ctrl_c_saves_and_resume_gives_the_same_result(tmp_path, monkeypatch, capsys):

@@ -125,3 +125,94 @@ def test_custom_scenario_errors(tmp_path):
         load_config(_write(tmp_path, "[scenario\n"))
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "missing.toml")
+
+
+_PLANT_TOML = """
+[scenario]
+name = "bad-plant"
+[scenario.plant]
+drift = "p.py:drift"
+diffusion = "p.py:diffusion"
+n = 2
+[scenario.reference]
+offset = 0.0
+amplitude = [0.5]
+omega = [1.0]
+[scenario.kc]
+offset = [2.0, 3.0]
+[scenario.kb]
+offset = [1.5, 2.5]
+[scenario.dead_zone]
+c_r = 0.2
+c_l = -0.3
+m_r = 1.0
+m_l = 1.0
+[scenario.initial]
+x = [0.0, 0.0]
+theta = [0.1, 0.1]
+r = [0.0, 0.0]
+"""
+
+_GOOD_DRIFT = "def drift(t, x):\n    return -x\n"
+_GOOD_DIFFUSION = "def diffusion(t, x):\n    return 0.1 * torch.ones_like(x)[..., None]\n"
+
+
+@pytest.mark.parametrize("module,match", [
+    ("raise RuntimeError('no licence server')\n", r"importing 'p.py' failed \(RuntimeError: no licence server\)"),
+    ("import sys\nsys.exit(3)\n", r"importing 'p.py' failed \(SystemExit: 3\)"),
+    ("import no_such_package_here\n", r"importing 'p.py' failed \(ModuleNotFoundError"),
+    (_GOOD_DIFFUSION + "def drift(t, x):\n    return x[:, :1]\n", r"Plant.drift returned shape \(2, 1\) .* expected \(2, 2\)"),
+    (_GOOD_DRIFT + "def diffusion(t, x):\n    return x[..., None] * float('nan')\n", "Plant.diffusion returned non-finite"),
+    (_GOOD_DIFFUSION + "def drift(t, x):\n    return torch.zeros(2, 2, dtype=x.dtype)\n",
+     r"Plant.drift returned shape \(2, 2\) for x of shape \(3, 2\)"),  # written for 2 paths only
+    (_GOOD_DIFFUSION + "def drift(t, x):\n    return x.numpy()\n", "Plant.drift returned ndarray"),
+    (_GOOD_DIFFUSION + "def drift(t, x):\n    return x.float()\n", "Plant.drift returned dtype torch.float32"),
+    (_GOOD_DIFFUSION + "def drift(x):\n    return x\n", r"Plant.drift\(t, x\) raised TypeError"),
+    (_GOOD_DRIFT + "diffusion = 3\n", "no callable 'diffusion'"),
+])
+def test_a_bad_plant_is_a_config_error(tmp_path, module, match):
+    (tmp_path / "p.py").write_text("import torch\n" + module)
+    with pytest.raises(ConfigError, match=match):
+        load_config(_write(tmp_path, _PLANT_TOML))
+
+
+def test_a_bad_plant_through_the_cli_exits_2_before_simulating(tmp_path, monkeypatch, capsys):
+    from tuning import cli
+
+    (tmp_path / "p.py").write_text("import torch\n" + _GOOD_DIFFUSION + "def drift(t, x):\n    return x * float('inf')\n")
+    cfg = _write(tmp_path, _PLANT_TOML)
+    monkeypatch.setattr(cfc_torch, "simulate", lambda *a, **k: pytest.fail("simulated"))
+    assert cli.tune_main(["--config", str(cfg), "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {cfg}: [scenario") and "Plant.drift returned non-finite" in err
+
+
+@pytest.mark.parametrize("body,match", [
+    ("[scenario]\npreset = 'paper-example-1'\nt_final = '30'\n", r"\[scenario\].t_final = '30': give a finite number"),
+    ("[scenario]\npreset = 'paper-example-1'\nallow_infeasible = 'yes'\n", "allow_infeasible = 'yes': give true or false"),
+    ("[scenario]\npreset = ['paper-example-1']\n", r"\[scenario\].preset = \['paper-example-1'\]: choose one of"),
+    ("scenario = 5\n", r"\[scenario\] = 5: give a table"),
+    ("[tune]\niterations = 1.5\n", r"\[tune\].iterations = 1.5: give an integer"),
+    ("[tune]\nlr = 'fast'\n", r"\[tune\].lr = 'fast': give a finite number"),
+    ("[tune]\nlr = -0.1\n", r"\[tune\]: TunerSettings.lr = -0.1"),
+    ("[tune]\ncompile = 1\n", r"\[tune\].compile = 1: give true or false"),
+    ("[tune]\ngains = 5\n", r"\[tune\].gains = 5: give a list of gain names"),
+    ("[tune]\ngains = ['c', 'kappa']\n", r"\[tune\].gains: .*unknown gain"),
+    ("[tune]\nseed = 1099511627776\n", r"\[tune\].seed: seed = 1099511627776"),
+    ("[tune]\nzeroth_order = [1]\n", r"\[tune\].zeroth_order = \[1\]: give a list of strings"),
+    ("[tune]\nc_min = nan\n", r"\[tune\].c_min = nan: give a finite number"),
+    ("[verify]\nlevel = inf\n", r"\[verify\].level = inf: give a finite number"),
+    ("[verify]\nt_final = 10.0\n", r"\[verify\].t_final = 10.0: .*set \[scenario\].t_final"),
+    ("[cost]\neffort = -1.0\n", r"\[cost\]: CostWeights.effort = -1.0"),
+    ("[start]\nc = [2.0, true]\na = 2.0\ngamma = 1.0\nsigma = 0.1\nzeta = 20.0\n", r"\[start\]: gains c = \[2.0, True\]"),
+    ("[start]\nc = [[2.0], [3.0]]\na = 2.0\ngamma = 1.0\nsigma = 0.1\nzeta = 20.0\n", r"\[start\] gives 2 candidates"),
+    ("[baseline]\nrandom_search = '10'\n", r"\[baseline\].random_search = '10'"),
+])
+def test_values_of_the_wrong_type_are_named(tmp_path, body, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(_write(tmp_path, body))
+
+
+def test_zero_turns_patience_and_the_tail_rule_off(tmp_path):
+    cfg = load_config(_write(tmp_path, "[tune]\npatience = 0\ncheck_tail_level = 0\n"))
+    assert cfg.tuner == {"patience": None, "check_tail_level": None}
