@@ -33,7 +33,7 @@ def _exit_probability(b: float, s: float, t: float, terms: int = 50) -> float:
 
 def _scenario() -> C.Scenario:
     def drift(t, x):  # f_1 = -x_2 cancels the chain term: dx_1 = s dW
-        x1, x2 = x.T
+        _x1, x2 = x.T
         return torch.stack([-x2, -x2], dim=0).T
 
     def diffusion(t, x):
