@@ -388,3 +388,15 @@ def test_real_sigint_and_resume(tmp_path):
     a = json.loads((tmp_path / "ref" / "gains.json").read_text())
     b = json.loads((out / "gains.json").read_text())
     assert a["gains"] == b["gains"] and _strip(a["history"]) == _strip(b["history"])
+
+
+def test_the_default_compiled_path_reports_its_engine(tmp_path, safe_gains, capsys):
+    """cfc-verify compiles by default; its JSON says the compiled engine ran, or why it fell back."""
+    out = tmp_path / "v.json"
+    rc = cli.verify_main([str(safe_gains), "--preset", "paper-example-1", "--horizon", "0.05", "--paths", "6",
+                          "--batch", "6", "--level", "0.5", "--json", str(out), "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    rep = json.loads(out.read_text())["reports"]["gains"]
+    engine = rep["engine"]
+    assert engine == "compiled" or (engine.startswith("eager (compile failed: ") and len(engine) > 30), engine
+    assert rep["paths"] == 6 and rep["violations"] == 0
