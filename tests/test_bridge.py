@@ -77,3 +77,7 @@ def test_the_bridge_estimate_matches_the_closed_form_where_the_grid_misses_cross
     # the grid alone misses a large part of the crossings at this step (Broadie-Glasserman: the
     # bound sits ~0.58 s sqrt(dt) further out): the comparison above can tell the two apart
     assert exact - grid > 3.5 * sd, (grid, exact, sd)
+    # Result.metrics reports the same expectation, in paths: Σ over paths not seen violating
+    extra = res.metrics()["bridge_expected_extra"]
+    assert extra == pytest.approx(float(((1.0 - viol) * res.bridge_crossing).sum()), rel=1e-12)
+    assert (grid * PATHS + extra) / PATHS == pytest.approx(bridged, rel=1e-12)

@@ -61,8 +61,3 @@ def test_dead_zone_rejects_bad_parameters(field, value):
     kw[field] = value
     with pytest.raises(ct.ScenarioError, match=rf"DeadZone\.{field} = {value!r}"):
         ct.DeadZone(**kw)
-
-
-def test_dead_zone_is_a_value_error():
-    with pytest.raises(ValueError):
-        ct.DeadZone(c_r=-1.0, c_l=-1.9, m_r=1.0, m_l=1.2)

@@ -64,9 +64,15 @@ def test_example_2_preset_matches_spec(ex2, gen):
     assert ex2.allow_infeasible
 
 
-def test_preset_registry():
-    assert set(presets.PRESETS) == {"paper-example-1", "paper-example-2"}
-    assert presets.PRESETS["paper-example-1"]().name == "paper-example-1"
+@pytest.mark.parametrize("name", sorted(presets.PRESETS))
+def test_every_preset_runs_its_paper_gains_and_flags_its_own_feasibility(name):
+    # What --preset NAME gives: a scenario named NAME whose paper gains simulate, and which is
+    # marked allow_infeasible exactly when its bounds reach <= 0 on its horizon.
+    sc = presets.PRESETS[name]()
+    assert sc.name == name and sc.paper_gains is not None
+    assert sc.allow_infeasible == bool(sc.feasibility())
+    res = ct.simulate(sc, sc.paper_gains, t_final=0.02, n_paths=2, seed=0, record_every=None)
+    assert bool(torch.isfinite(res.int_e2).all()) and bool((res.int_e2 > 0).all())
 
 
 # ---------------------------------------------------------------- feasibility

@@ -158,13 +158,6 @@ def test_clopper_pearson_edges_and_paths_needed():
         ct.paths_needed(0.0)
 
 
-def test_brownian_bridge_estimate(ex1):
-    res = ct.simulate(ex1, ex1.paper_gains, t_final=0.1, n_paths=4, seed=8, brownian_bridge=True)
-    b = res.bridge_crossing
-    assert b.shape == (4,) and torch.isfinite(b).all() and (b >= 0).all() and (b <= 1).all()
-    assert "bridge_expected_extra" in res.metrics()
-
-
 # ---------------------------------------------------------------- randomness
 def test_same_seed_same_result_and_different_seed_differs(ex1):
     a = ct.simulate(ex1, ex1.paper_gains, t_final=0.1, n_paths=3, seed=11)
@@ -298,15 +291,34 @@ def test_float32_run_is_close_to_float64(ex1):
     assert torch.equal(r32b.x, r32.x)
 
 
-@pytest.mark.parametrize("filt", [ct.ImplicitLevantFilter(), ct.FirstOrderFilter(tau=0.02)])
-def test_other_filters_run_and_track(ex1, filt):
+@pytest.mark.parametrize("kind", [ct.ImplicitLevantFilter, ct.FirstOrderFilter])
+def test_the_loop_steps_w_with_the_chosen_filter(ex1, kind):
+    # Every step's w_{i,k+1} is the configured filter's update of (w_{i,k}, α_{i-1,k}); for the
+    # first-order filter that is the lag w + dt/τ (α - w).
+    calls = []
+
+    @dataclasses.dataclass(frozen=True)
+    class Spy(kind):
+        def update(self, w, z2, alpha_prev, wdot, zeta, zeta_m, dt):
+            out = super().update(w, z2, alpha_prev, wdot, zeta, zeta_m, dt)
+            calls.append((w.detach().clone(), alpha_prev.detach().clone(), out[0].detach().clone()))
+            return out
+
+    filt = Spy(tau=0.02) if kind is ct.FirstOrderFilter else Spy()
     sc = dataclasses.replace(ex1, command_filter=filt)
-    res = ct.simulate(sc, sc.paper_gains, t_final=0.3, n_paths=2, seed=32)
+    steps = 300
+    res = ct.simulate(sc, sc.paper_gains, t_final=steps * 1e-3, n_paths=2, seed=32)
     assert not res.failed.any()
-    for name in TRAJ:
-        assert torch.isfinite(getattr(res, name)).all()
-    ref = ct.simulate(ex1, ex1.paper_gains, t_final=0.3, n_paths=2, seed=32)
-    assert not torch.equal(res.w[:, :, 1:], ref.w[:, :, 1:])  # the option is used
+    n_filters = sc.n - 1
+    assert len(calls) == steps * n_filters
+    for k in range(0, steps, 37):
+        for j in range(n_filters):
+            w, alpha, w_next = calls[k * n_filters + j]
+            torch.testing.assert_close(res.w[k, :, j + 1], w.reshape(-1), rtol=0, atol=0)
+            torch.testing.assert_close(res.w[k + 1, :, j + 1], w_next.reshape(-1), rtol=0, atol=0)
+            if kind is ct.FirstOrderFilter:
+                torch.testing.assert_close(w_next, w + 1e-3 / 0.02 * (alpha - w), rtol=1e-12, atol=1e-12)
+    assert float(res.w[-1, :, 1:].abs().max()) > 0.0  # the filters moved
 
 
 def test_checkpointing_gives_the_same_values_and_gradients(ex1):
@@ -390,11 +402,26 @@ def test_bad_gains(ex1):
         ct.Gains(c=5.7, a=2.0, gamma=1.0, sigma=0.1, zeta=-20.0)
 
 
-def test_every_input_error_is_a_value_error():
-    for cls in (ct.CFCError, ct.GainsError, ct.ScenarioError, ct.NoiseError, ct.InfeasibleScenarioError):
-        assert issubclass(cls, ValueError)
-    assert issubclass(ct.InfeasibleScenarioError, ct.ScenarioError)
-    assert issubclass(ct.ScenarioWarning, UserWarning)
+@pytest.mark.parametrize("call,cls,names", [
+    (lambda sc: ct.simulate(sc, ct.Gains(c=[5.7, 5.7], a=2.0, gamma=1.0, sigma=0.1, zeta=20.0), t_final=0.01,
+                            n_paths=1, seed=0), ct.GainsError, "Gains.c has 2 channels"),
+    (lambda sc: ct.DeadZone(c_r=-1.0, c_l=-1.9, m_r=1.0, m_l=1.2), ct.ScenarioError, "DeadZone.c_r = -1.0"),
+    (lambda sc: ct.simulate(sc, sc.paper_gains, t_final=0.01, n_paths=0, seed=0), ct.NoiseError, "n_paths = 0"),
+    (lambda sc: ct.simulate(sc, sc.paper_gains, t_final=0.015, dt=0.01, n_paths=1, seed=0), ct.ScenarioError,
+     "t_final = 0.015"),
+    (lambda sc: dataclasses.replace(ct.presets.paper_example_2(), allow_infeasible=False), None, None),
+], ids=["gains", "dead zone", "noise", "horizon", "infeasible"])
+def test_bad_input_is_caught_by_except_value_error_with_its_own_class(ex1, call, cls, names):
+    # What a user's `except ValueError` sees: every input error of the public API, as its own class
+    # (an infeasible scenario is refused when it is simulated).
+    with pytest.raises(ValueError) as info:
+        if cls is None:
+            sc = call(ex1)
+            cls, names = ct.InfeasibleScenarioError, "kc_3(t) reaches 0"
+            ct.simulate(sc, sc.paper_gains, t_final=2.4, dt=0.01, n_paths=1, seed=0)
+        else:
+            call(ex1)
+    assert type(info.value) is cls and names in str(info.value), (type(info.value), str(info.value))
 
 
 def test_infeasible_example_2_warns_and_runs(ex2):

@@ -43,8 +43,11 @@ def test_seed_roles_are_disjoint_for_all_run_seeds():
     for lo, hi in tune:
         for lo2, hi2 in held:
             assert hi <= lo2 or hi2 <= lo
-    assert seed_for(3, "verify", 0) == 3_500_000
-    assert set(ROLES) == {"tune", "check", "verify"}
+    # every (run seed, role, index) names its own noise seed, inside its role's range
+    picks = [(s, r, i) for s in (0, 1, 7) for r in ROLES for i in (0, 1, 99_999)]
+    drawn = [seed_for(*pick) for pick in picks]
+    assert len(set(drawn)) == len(picks)
+    assert all(role_range(s, r)[0] <= d < role_range(s, r)[1] for (s, r, _), d in zip(picks, drawn, strict=True))
     with pytest.raises(SeedError):
         seed_for(0, "tune", 100_000)
     with pytest.raises(SeedError):
