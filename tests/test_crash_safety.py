@@ -125,11 +125,26 @@ def _job(out: Path):
     )
 
 
+def _process_state():
+    import warnings
+
+    import torch
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return list(warnings.filters), torch.get_num_threads(), torch.get_default_dtype(), mask
+
+
 def test_a_tune_interrupted_and_resumed_five_times_ends_where_an_uninterrupted_one_does(tmp_path):
     from tuning.optimise import TuningInterrupted
     from tuning.run import run_job
 
+    before = _process_state()
     ref = run_job(_job(tmp_path / "ref"))
+    # The first run may import torch._dynamo (torch.optim does, lazily), and sympy then adds its own
+    # warning filter: compare the filters from after the first run on, the rest from the start.
+    after_first = _process_state()
+    assert after_first[1:] == before[1:], "the library left a process-wide setting changed"
     # Ctrl-C after iterations 1, 2 and 3 of 4, in the random search and in the verification.
     stops = [("iteration", 1), ("iteration", 2), ("iteration", 3), ("random search", 3), ("verification", 4)]
     seen: list[tuple[str, int]] = []
@@ -153,6 +168,7 @@ def test_a_tune_interrupted_and_resumed_five_times_ends_where_an_uninterrupted_o
             interrupted += 1
             resume = True
     assert interrupted == 5 and not stops, seen
+    assert _process_state() == after_first, "interrupted and resumed runs left a process-wide setting changed"
     strip = [{k: v for k, v in h.items() if k != "wall_s"} for h in got.payload["history"]]
     assert strip == [{k: v for k, v in h.items() if k != "wall_s"} for h in ref.payload["history"]]
     assert got.payload["gains"] == ref.payload["gains"] and got.exit_code == ref.exit_code
