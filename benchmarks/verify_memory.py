@@ -5,8 +5,11 @@
 
 Each count runs in a fresh process (so one run's peak cannot hide another's): paper example 1,
 its paper gains, `tuning.verify` with batches of --batch paths (the CLI's default 1,000), the
-compiled path unless --no-compile. The child prints its peak resident set size (getrusage's
-ru_maxrss) before and after verifying; the table gives both, and the growth per 1,000 paths.
+compiled path unless --no-compile. After one warm-up batch (imports, compiled graphs, one
+batch's buffers) the child records its resident set size, verifies, and records it again: the
+peak (getrusage's ru_maxrss) and, since a peak set while compiling could hide later growth,
+the current size (VmRSS of /proc/self/status, Linux). The table gives both and the growth of
+the peak per 1,000 paths.
 Verification keeps one float per path (its worst ratio, for the tail estimate) and nothing
 else that grows: 0.8 MB at 100,000 paths.
 """
@@ -30,6 +33,17 @@ def _peak_mib() -> float:
     return kib / 1024.0 if sys.platform != "darwin" else kib / 2**20
 
 
+def _current_mib() -> float | None:
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def child(paths: int, horizon: float, batch: int, compile_: bool) -> dict:
     import dataclasses
 
@@ -43,11 +57,12 @@ def child(paths: int, horizon: float, batch: int, compile_: bool) -> dict:
     settings = VerificationSettings(paths=paths, batch=batch, t_final=horizon, compile=compile_)
     # one batch first, so the "before" figure holds the imports, the compiled graphs and one batch's buffers
     verify(sc, sc.paper_gains, dataclasses.replace(settings, paths=batch))
-    before = _peak_mib()
+    before, now_before = _peak_mib(), _current_mib()
     t0 = time.perf_counter()
     rep = verify(sc, sc.paper_gains, settings)
     return {"paths": rep.paths, "violations": rep.violations, "engine": rep.engine, "wall_s": time.perf_counter() - t0,
-            "peak_before_mib": before, "peak_after_mib": _peak_mib()}
+            "peak_before_mib": before, "peak_after_mib": _peak_mib(), "rss_before_mib": now_before,
+            "rss_after_mib": _current_mib()}
 
 
 def main() -> None:
@@ -65,7 +80,8 @@ def main() -> None:
     rows = []
     print(f"verification of paper example 1, {args.horizon:g} s paths, batches of {args.batch}, "
           f"{'compiled' if args.compile else 'eager'}, one process per row")
-    print(f"{'paths':>9} {'peak RSS before':>16} {'peak RSS after':>15} {'growth':>8} {'wall':>8}  engine")
+    print(f"{'paths':>9} {'peak RSS before':>16} {'peak RSS after':>15} {'growth':>8} {'RSS before':>11} "
+          f"{'RSS after':>11} {'wall':>8}  engine")
     for n in args.paths:
         cmd = [sys.executable, __file__, "--child", str(n), "--horizon", str(args.horizon), "--batch", str(args.batch),
                "--compile" if args.compile else "--no-compile"]
@@ -73,8 +89,10 @@ def main() -> None:
         row = json.loads(out.strip().splitlines()[-1])
         rows.append(row)
         growth = row["peak_after_mib"] - row["peak_before_mib"]
+        now = "".join(f" {v:>7.0f} MiB" if v is not None else f" {'-':>11}"
+                      for v in (row["rss_before_mib"], row["rss_after_mib"]))
         print(f"{row['paths']:>9,} {row['peak_before_mib']:>12.0f} MiB {row['peak_after_mib']:>11.0f} MiB "
-              f"{growth:>4.0f} MiB {row['wall_s']:>7.1f}s  {row['engine']}", flush=True)
+              f"{growth:>4.0f} MiB{now} {row['wall_s']:>7.1f}s  {row['engine']}", flush=True)
     if len(rows) > 1:
         a, b = rows[0], rows[-1]
         per_k = (b["peak_after_mib"] - a["peak_after_mib"]) / ((b["paths"] - a["paths"]) / 1000)
