@@ -52,8 +52,10 @@ class NoiseStream:
                  rng: str = "cpu", steps: int | None = None, prefetch: bool = False) -> None:
         if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
             raise NoiseError(f"seed = {seed!r}; give a non-negative int")
-        if not isinstance(paths, int) or paths < 1:
+        if not isinstance(paths, int) or isinstance(paths, bool) or paths < 1:
             raise NoiseError(f"n_paths = {paths!r}; give an int >= 1")
+        if not isinstance(r, int) or isinstance(r, bool) or r < 1:
+            raise NoiseError(f"r = {r!r}; give the number of Wiener channels, an int >= 1")
         if rng not in RNG_PLACES:
             raise NoiseError(f"rng = {rng!r}; use 'cpu' (the same noise on every device, the default) or 'device' "
                              "(drawn on the simulation's device: fast on a GPU, other values than the CPU's)")

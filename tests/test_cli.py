@@ -400,3 +400,16 @@ def test_the_default_compiled_path_reports_its_engine(tmp_path, safe_gains, caps
     engine = rep["engine"]
     assert engine == "compiled" or (engine.startswith("eager (compile failed: ") and len(engine) > 30), engine
     assert rep["paths"] == 6 and rep["violations"] == 0
+
+
+def test_ctrl_c_while_the_input_is_read_exits_130(tmp_path, monkeypatch, capsys, safe_gains):
+    def load_config(path):  # e.g. a Ctrl-C while a plant module imports
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "load_config", load_config)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("")
+    assert cli.tune_main([*TINY, "--config", str(cfg), "--out", str(tmp_path / "run")]) == 130
+    assert "interrupted before the run started" in capsys.readouterr().err
+    assert cli.verify_main([str(safe_gains), "--preset", "paper-example-1", "--config", str(cfg)]) == 130
+    assert "interrupted before verification started" in capsys.readouterr().err

@@ -38,6 +38,13 @@ def test_bad_seed_is_named(seed):
         NoiseStream(2, 1, seed, dtype=torch.float64, device="cpu")
 
 
+@pytest.mark.parametrize("paths,r,match", [(True, 1, "n_paths = True"), (0, 1, "n_paths = 0"), (2.0, 1, "n_paths = 2.0"),
+                                          (2, 0, "r = 0"), (2, True, "r = True"), (2, 1.0, "r = 1.0")])
+def test_bad_path_and_channel_counts_are_named(paths, r, match):
+    with pytest.raises(NoiseError, match=match):
+        NoiseStream(paths, r, 0, dtype=torch.float64, device="cpu")
+
+
 def test_device_rng_on_the_cpu_is_the_cpu_stream():
     # rng="device" draws with a generator on the simulation's device; on the CPU that is the CPU stream.
     assert torch.equal(make_noise(1500, 3, seed=6, rng="device"), make_noise(1500, 3, seed=6))

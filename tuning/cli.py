@@ -471,6 +471,9 @@ def tune_main(argv: list[str] | None = None) -> int:
         resume = _resume_flag(job, args.resume)
     except (ValueError, SeedError) as exc:  # ConfigError, ParamError, CFCError, InfeasibleScenarioError ...
         return _fail(str(exc))
+    except KeyboardInterrupt:  # while reading the config or importing a plant: nothing started
+        print("\ninterrupted before the run started; nothing saved", file=sys.stderr)
+        return _interrupted()
     torch.set_num_threads(args.threads)
     remove_stale_temps(job.out)  # temp files of writes that a kill cut short
     s = job.settings
@@ -607,6 +610,9 @@ def verify_main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--compare-paper: scenario {scenario.name!r} has no paper gains")
     except (ValueError, SeedError) as exc:
         return _fail(str(exc))
+    except KeyboardInterrupt:
+        print("\ninterrupted before verification started", file=sys.stderr)
+        return _interrupted()
     torch.set_num_threads(args.threads)
     _allow_recompiles(vs.compile)
     cands = {"gains": gains}
