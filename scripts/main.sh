@@ -10,4 +10,5 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 OUT=${OUT:-runs/paper-example-1}
-exec cfc-tune --preset paper-example-1 --random-search 100 --verify-paths 12000 --out "$OUT" --resume auto "$@"
+args=(--preset paper-example-1 --random-search 100 --verify-paths 12000 --out "$OUT")
+exec cfc-tune "${args[@]}" --resume auto "$@"
