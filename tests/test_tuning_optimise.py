@@ -189,27 +189,49 @@ def test_a_failed_check_backtracks_to_the_best_passing_iterate(ex1):
     assert abs(h[1]["c_1"] - start_c) < abs(off.history[1]["c_1"] - start_c)
 
 
-def test_risk_constraint_moves_its_multiplier_and_target_with_the_checks(ex1):
-    # From gains that break kc_3, every check fails: the target ρ̄ tightens by target_step, μ
-    # doubles, and λ moves by μ (CVaR_check - ρ̄) with the check batch's CVaR of the worst ratio.
+def test_risk_constraint_follows_the_checks(ex1):
+    # From gains that break kc_3 every check fails: ρ̄ is set below the minibatch CVaR since the
+    # last check (minus target_step), μ doubles, and from the second check on λ moves by
+    # μ (CVaR - ρ̄), the method of multipliers.
     from tuning.settings import RiskConstraint
 
-    risk = RiskConstraint(beta=0.75, target=0.9, target_step=0.1, target_floor=0.75, penalty=2.0)
+    risk = RiskConstraint(beta=0.75, target_step=0.1, target_floor=0.2, penalty=2.0)
     space = GainSpace(start=HOT, n=3, tune="c")
-    s = _settings(iterations=2, horizon=0.3, check_every=1, zeroth_order=(), risk=risk)
+    s = _settings(iterations=3, horizon=0.3, check_every=1, zeroth_order=(), risk=risk)
     res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.3, batch=4))
     h = res.history
-    assert [r["check_passed"] for r in h] == [False, False]
-    assert [r["risk_target"] for r in h] == pytest.approx([0.9, 0.8])  # the value the iteration used
-    assert [r["risk_penalty"] for r in h] == [2.0, 4.0]
-    lam = 0.0
-    for r in h:
-        assert r["risk_multiplier"] == pytest.approx(lam)
-        lam = max(0.0, lam + r["risk_penalty"] * (r["check_cvar"] - r["risk_target"]))
-    assert res.state.risk.multiplier == pytest.approx(lam) and lam > 0
-    assert res.state.risk.target == pytest.approx(0.75)  # floored
-    assert "risk" in h[0] and "barrier" in h[0]  # the loss: tracking + ψ, no margin terms
-    assert h[0]["barrier"] == 0 and h[0]["peak"] == 0
+    assert [r["check_passed"] for r in h] == [False] * 3
+    assert h[0]["risk_target"] is None and h[0]["risk"] == 0  # no level before the first check
+    assert h[1]["risk_target"] == pytest.approx(max(0.2, h[0]["cvar"] - 0.1))
+    assert h[2]["risk_target"] == pytest.approx(max(0.2, min(h[1]["risk_target"], h[1]["cvar"] - 0.1)))
+    assert [r["risk_penalty"] for r in h] == [2.0, 4.0, 8.0]
+    assert h[1]["risk_multiplier"] == 0.0
+    assert h[2]["risk_multiplier"] == pytest.approx(max(0.0, 4.0 * (h[1]["cvar"] - h[1]["risk_target"])))
+    assert h[0]["barrier"] == 0 and h[0]["peak"] == 0  # the loss is tracking + ψ, no margin terms
+
+
+def test_risk_target_ratchets_to_the_best_passing_design():
+    from tuning.checks import CheckEntry
+    from tuning.gradient import RiskState
+    from tuning.optimise import TunerState, _Loop
+    from tuning.settings import RiskConstraint
+
+    rc = RiskConstraint(allowance=0.05, target_step=0.1, penalty=3.0)
+    state = TunerState(theta=torch.zeros(1), settings={}, weights={}, tune=[], barrier_onset=0.8,
+                       risk=RiskState(target=0.6, multiplier=1.0, penalty=3.0),
+                       history=[{"cvar": 0.4, "check_passed": True}, {"cvar": 0.5}, {"cvar": 0.7}])
+    loop = _Loop(None, None, TunerSettings(risk=rc), CostWeights(), VerificationSettings(), state, torch.zeros(1))
+    entry = CheckEntry(passed=True, violations=0, paths=10, score=0.1, rms_e_late=0.3, peak=0.6)
+    loop.adapt_risk(entry, {"cvar": 0.6}, best_now=True)  # mean CVaR since the last check: 0.6
+    assert state.risk == RiskState(target=pytest.approx(0.65), multiplier=pytest.approx(1.0), penalty=3.0)
+    state.history.append({"cvar": 0.6, "check_passed": True})
+    loop.adapt_risk(dataclasses.replace(entry, passed=False), {"cvar": 0.9}, best_now=False)
+    # λ: 1 + 3 (0.9 - ρ̄ 0.65); ρ̄: min(0.65, 0.9 - 0.1); μ doubles
+    assert state.risk.multiplier == pytest.approx(1.75) and state.risk.target == pytest.approx(0.65)
+    assert state.risk.penalty == 6.0
+    state.history.append({"cvar": 0.9, "check_passed": False})
+    loop.adapt_risk(dataclasses.replace(entry, passed=False), {"cvar": 0.7}, best_now=False)
+    assert state.risk.target == pytest.approx(0.6)  # min(0.65, 0.7 - 0.1)
 
 
 def test_risk_constraint_is_validated():
@@ -217,6 +239,6 @@ def test_risk_constraint_is_validated():
 
     with pytest.raises(ValueError, match="beta"):
         RiskConstraint(beta=1.0)
-    with pytest.raises(ValueError, match="target_floor"):
-        RiskConstraint(target=0.8, target_floor=0.9)
     assert TunerSettings(risk={"beta": 0.8}).risk == RiskConstraint(beta=0.8)
+    with pytest.raises(ValueError, match="target"):
+        RiskConstraint(target=0.1)  # below target_floor

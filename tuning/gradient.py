@@ -30,9 +30,9 @@ __all__ = ["Minibatch", "MinibatchGradient", "RiskState", "minibatch_gradient", 
 
 @dataclass(frozen=True, kw_only=True)
 class RiskState:
-    """The risk constraint's outer-loop values: target ρ̄, multiplier λ, penalty μ."""
+    """The risk constraint's outer-loop values: target ρ̄ (None: not yet set), multiplier λ, penalty μ."""
 
-    target: float
+    target: float | None
     multiplier: float
     penalty: float
 
@@ -85,6 +85,9 @@ def minibatch_loss(result: Result, weights: CostWeights, risk: RiskConstraint | 
     if risk is None:
         return cost(result, weights)
     base = cost(result, replace(weights, barrier=0.0, peak=0.0))
+    if risk_state.target is None:  # no check has set the level yet
+        return CostValue(total=base.total, parts={**base.parts, "risk": torch.zeros_like(base.total)},
+                         violation_fraction=base.violation_fraction, failed_fraction=base.failed_fraction)
     cvar = worst_ratio_cvar(result, risk.beta)
     psi = augmented_lagrangian(cvar - risk_state.target, risk_state.multiplier, risk_state.penalty)
     return CostValue(total=base.total + psi, parts={**base.parts, "risk": psi},

@@ -13,8 +13,8 @@
 Safety terms: with the margin-penalty objective (the default) a failed check lowers the onset
 q0 of the cost's margin terms and grows their weights (TunerSettings.margin_step,
 penalty_growth); with a risk constraint (TunerSettings.risk) every check moves the augmented
-Lagrangian's multiplier by the check batch's constraint value and a failed check lowers the
-target ρ̄ and grows the penalty μ (tuning.settings.RiskConstraint).
+Lagrangian's multiplier, and the checks set its target ρ̄: the minibatch CVaR of the best
+passing design plus an allowance, lowered by a failed check (tuning.settings.RiskConstraint).
 
 The loop state (`TunerState`: θ, optimiser state, iteration, history, best, adaptation) is
 handed to a checkpoint callback after every iteration as a plain dict (`TunerState.to_dict`);
@@ -225,11 +225,14 @@ class _Loop:
         return check_entries(self.scenario, [self.space.to_gains(theta.detach())], settings=self.settings,
                              weights=self.weights, verification=self.verification)[0]
 
-    def keep_if_better(self, entry: CheckEntry, iteration: int, source: str) -> None:
+    def keep_if_better(self, entry: CheckEntry, iteration: int, source: str) -> bool:
+        """Keep the current θ as the best if its check is better; True if it was kept."""
         best = self.state.best
-        if better(entry, None if best is None else best.entry):
-            self.state.best = BestIterate(theta=self.theta.detach().clone(), iteration=iteration, source=source,
-                                          entry=entry)
+        if not better(entry, None if best is None else best.entry):
+            return False
+        self.state.best = BestIterate(theta=self.theta.detach().clone(), iteration=iteration, source=source,
+                                      entry=entry)
+        return True
 
     def iteration_weights(self) -> CostWeights:
         st, w = self.state, self.weights
@@ -271,20 +274,37 @@ class _Loop:
         record.update(self.space.describe(self.theta))
         return record
 
-    def adapt_after_check(self, entry: CheckEntry, record: dict[str, Any]) -> None:
+    def recent_cvar(self, record: dict[str, Any]) -> float:
+        """Mean minibatch CVaR_β(ρ) since the previous check (this iteration's included)."""
+        vals = [record["cvar"]]
+        for r in reversed(self.state.history):
+            if "check_passed" in r:
+                break
+            vals.append(r["cvar"])
+        return sum(vals) / len(vals)
+
+    def adapt_risk(self, entry: CheckEntry, record: dict[str, Any], best_now: bool) -> None:
+        """The risk constraint's outer step (RiskConstraint): multiplier, then the ratchet of ρ̄."""
+        rc, r = self.settings.risk, self.state.risk
+        cvar = self.recent_cvar(record)
+        lam = r.multiplier if r.target is None else max(0.0, r.multiplier + r.penalty * (cvar - r.target))
+        target, penalty = r.target, r.penalty
+        if entry.passed and best_now:
+            target = cvar + rc.allowance
+        elif not entry.passed:
+            target = max(rc.target_floor, cvar - rc.target_step if target is None else min(target, cvar - rc.target_step))
+            penalty = min(rc.penalty * rc.penalty_cap, penalty * rc.penalty_growth)
+        self.state.risk = RiskState(target=target, multiplier=lam, penalty=penalty)
+
+    def adapt_after_check(self, entry: CheckEntry, record: dict[str, Any], best_now: bool) -> None:
         """Move the safety terms after a check; on a failed one, tighten and maybe backtrack."""
         s, st = self.settings, self.state
-        if st.risk is not None and entry.cvar is not None:
-            r = st.risk
-            st.risk = replace(r, multiplier=max(0.0, r.multiplier + r.penalty * (entry.cvar - r.target)))
+        if st.risk is not None:
+            self.adapt_risk(entry, record, best_now)
         if entry.passed:
             return
         st.barrier_onset = max(s.margin_floor, st.barrier_onset - s.margin_step)
         st.penalty_scale = min(s.penalty_cap, st.penalty_scale * s.penalty_growth)
-        if st.risk is not None:
-            rc, r = s.risk, st.risk
-            st.risk = replace(r, target=max(rc.target_floor, r.target - rc.target_step),
-                              penalty=min(rc.penalty * rc.penalty_cap, r.penalty * rc.penalty_growth))
         best = st.best
         if s.backtrack is not None and best is not None and best.entry.passed:
             with torch.no_grad():  # back to the best passing iterate, fresh moments, smaller steps
@@ -379,8 +399,8 @@ def tune(
             if (s.check_every and (it + 1) % s.check_every == 0) or it + 1 == s.iterations:
                 entry = loop.check(loop.theta)
                 record.update(entry.record())
-                loop.keep_if_better(entry, it + 1, f"iteration {it + 1}")
-                loop.adapt_after_check(entry, record)
+                kept = loop.keep_if_better(entry, it + 1, f"iteration {it + 1}")
+                loop.adapt_after_check(entry, record, best_now=kept)
             record["wall_s"] = time.perf_counter() - t_it
             loop.track_progress(record)
             save()

@@ -18,19 +18,25 @@ class RiskConstraint:
     """Safety as a constraint: minimise tracking + effort s.t. CVaR_β(ρ) <= ρ̄ (an augmented Lagrangian).
 
     ρ is a path's worst constraint ratio, max_i max_t (|x_i|/kc_i, |ξ_i|/kb_i) (>= 1: the path
-    violates). CVaR_β(ρ) is the mean of the worst (1 − β) share of the paths' ρ
+    violates). CVaR_β(ρ) is the mean of the worst (1 − β) share of the minibatch paths' ρ
     (tuning.cost.worst_ratio_cvar): a smooth, tail-focused measure with a gradient on every
     minibatch, where the chance P(ρ >= 1) itself (~1e-4) has none. The minibatch loss adds
-    ψ(g, λ) = (max(0, λ + μ g)² − λ²) / (2μ) with g = CVaR_β(ρ) − ρ̄ to the tracking cost.
-    The checks drive the outer loop: after each check (3,000 full-horizon paths) the multiplier
-    moves by λ <- max(0, λ + μ g_check) with g_check the check batch's CVaR_β minus ρ̄, and a
-    check whose estimated violation probability misses the level lowers ρ̄ by target_step (not
-    below target_floor) and multiplies μ by penalty_growth (up to penalty_cap): the chance
-    constraint, which only full-horizon checks can see, sets how tight the smooth one must be.
+    ψ(g; λ, μ) = (max(0, λ + μ g)² − λ²) / (2μ) with g = CVaR_β(ρ) − ρ̄ to the tracking cost.
+
+    The checks set the level. Which CVaR is safe enough is known only from the full-horizon
+    check batches, so ρ̄ is a ratchet driven by them: a check that passes and gives the best
+    design so far sets ρ̄ to the minibatch CVaR measured since the previous check plus
+    `allowance` (room to improve tracking beyond the known-safe design); a check that fails
+    sets ρ̄ to that CVaR minus `target_step` (if lower than ρ̄), not below `target_floor`, and
+    multiplies μ by `penalty_growth` (up to `penalty_cap` times `penalty`). Every check moves the
+    multiplier, λ <- max(0, λ + μ g) with g the mean minibatch constraint value since the
+    previous check (the method of multipliers). Before the first check ρ̄ is `target` (None:
+    no constraint until a check has set it).
 
     Attributes:
         beta: CVaR level β in (0, 1): the worst (1 − β) share of the minibatch paths.
-        target: ρ̄ at the start, in (0, 1].
+        target: ρ̄ before the first check (None: unset), a ratio in (0, 2].
+        allowance: how far above the best passing design's CVaR the target is set.
         target_step, target_floor: how a failed check tightens ρ̄.
         penalty: μ at the start (cost units per unit of ratio).
         penalty_growth, penalty_cap: μ's growth on a failed check, and its cap (times `penalty`).
@@ -38,29 +44,32 @@ class RiskConstraint:
     """
 
     beta: float = 0.9
-    target: float = 0.85
-    target_step: float = 0.03
-    target_floor: float = 0.5
-    penalty: float = 1.0
+    target: float | None = None
+    allowance: float = 0.05
+    target_step: float = 0.05
+    target_floor: float = 0.3
+    penalty: float = 10.0
     penalty_growth: float = 2.0
     penalty_cap: float = 64.0
     multiplier: float = 0.0
 
     def __post_init__(self) -> None:
         checks = (("beta", 0.0 < self.beta < 1.0, "a level in (0, 1), e.g. 0.9"),
-                  ("target", 0.0 < self.target <= 1.0, "a ratio in (0, 1], e.g. 0.85"),
+                  ("allowance", 0.0 <= self.allowance < 1.0, "a ratio in [0, 1), e.g. 0.05"),
                   ("target_step", 0.0 <= self.target_step < 1.0, "a step in [0, 1)"),
-                  ("target_floor", 0.0 < self.target_floor <= self.target, "a ratio in (0, target]"),
-                  ("penalty", 0.0 < self.penalty < math.inf, "a weight > 0, e.g. 1"),
+                  ("target_floor", 0.0 < self.target_floor <= 2.0, "a ratio in (0, 2]"),
+                  ("penalty", 0.0 < self.penalty < math.inf, "a weight > 0, e.g. 10"),
                   ("penalty_growth", 1.0 <= self.penalty_growth < math.inf, "a factor >= 1"),
                   ("penalty_cap", 1.0 <= self.penalty_cap < math.inf, "a factor >= 1"),
                   ("multiplier", 0.0 <= self.multiplier < math.inf, "a multiplier >= 0"))
+        if self.target is not None:
+            checks += (("target", self.target_floor <= self.target <= 2.0, "a ratio in [target_floor, 2], or None"),)
         for name, ok, fix in checks:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok:
                 raise ValueError(f"RiskConstraint.{name} = {v!r}; give {fix}")
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, float | None]:
         return asdict(self)
 
 
