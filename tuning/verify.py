@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable
@@ -31,6 +32,8 @@ import torch
 import cfc_torch
 from cfc_torch import Gains, InfeasibleScenarioError, Scenario, ScenarioWarning, clopper_pearson_upper
 
+from . import distributed
+from .ledger import Ledger, LedgerError, current_folder, key_id, path_in, verification_key
 from .seeds import seed_for
 
 __all__ = ["VerificationReport", "VerificationSettings", "check_feasible", "relook", "verify", "verify_population"]
@@ -176,54 +179,102 @@ class VerificationReport:
         return f"{head}: {self.reason}"
 
 
+_SUMS = ("int_e2", "int_e2_late", "int_u2", "int_v2")
+_MAXES = ("max_abs_e", "max_abs_u", "max_abs_v")
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Part:
+    """One candidate's summaries over one batch: what `_Accumulator.fold` adds up.
+
+    Plain Python numbers, so that ranks can exchange them and a ledger can store them
+    (tuning.ledger) and every rank folds the same values in batch order.
+    top: the batch's largest per-path worst ratios, largest first: at least `keep` of them
+    (or all), and every ratio >= 1 or NaN, which is all `_Accumulator.top` and `tail` ever use.
+    """
+
+    paths: int
+    k: int
+    failed: int
+    tracked: int
+    sums: dict[str, float]
+    max: dict[str, float]
+    peak_x: list[float]
+    peak_xi: list[float]
+    first_violation: float
+    bridge: float | None
+    top: list[float]
+    hits: int
+    T: float
+    Tl: float
+
+    @classmethod
+    def of(cls, res: cfc_torch.Result, i: int | None, keep: int) -> _Part:
+        """Candidate i of a population result (i None: a result without population dimension)."""
+
+        def sel(t: torch.Tensor) -> torch.Tensor:
+            return t if i is None else t[i]
+
+        viol = sel(res.violated)
+        # Tracking and effort over the paths that did not fail (a failed path's integrals stop
+        # at its failure time), like Result.metrics.
+        ok = ~sel(res.failed)
+        sums = {}
+        for name in _SUMS:
+            v = sel(getattr(res, name)).to(torch.float64)
+            sums[name] = float(torch.where(ok, v, torch.zeros_like(v)).sum())
+        worst = torch.maximum(sel(res.peak_x).max(dim=-1).values, sel(res.peak_xi).max(dim=-1).values)
+        worst = worst.detach().to(torch.float64).flatten().cpu()
+        hits = int((worst >= 1.0).sum())
+        top = torch.topk(worst, min(worst.numel(), max(keep, hits + int(worst.isnan().sum())))).values.tolist()
+        bridge = None
+        if res.bridge_crossing is not None:
+            bc = sel(res.bridge_crossing)
+            bridge = float(torch.where(viol, torch.zeros_like(bc), bc).sum())
+        return cls(paths=viol.numel(), k=int(viol.sum()), failed=int(sel(res.failed).sum()), tracked=int(ok.sum()),
+                   sums=sums, max={name: float(sel(getattr(res, name)).max()) for name in _MAXES},
+                   peak_x=sel(res.peak_x).max(dim=0).values.tolist(), peak_xi=sel(res.peak_xi).max(dim=0).values.tolist(),
+                   first_violation=float(sel(res.t_violated).min()), bridge=bridge, top=top, hits=hits,
+                   T=res.steps * res.dt, Tl=res.late_duration)
+
+
 class _Accumulator:
-    """Running per-candidate sums over batches."""
+    """Running per-candidate sums over batches, folded in batch order (one `_Part` each)."""
 
     def __init__(self, n: int) -> None:
         self.paths = 0
         self.k = 0
         self.failed = 0
-        self.sums = {"int_e2": 0.0, "int_e2_late": 0.0, "int_u2": 0.0, "int_v2": 0.0}
-        self.max = {"max_abs_e": 0.0, "max_abs_u": 0.0, "max_abs_v": 0.0}
+        self.sums = dict.fromkeys(_SUMS, 0.0)
+        self.max = dict.fromkeys(_MAXES, 0.0)
         self.peak_x = [0.0] * n
         self.peak_xi = [0.0] * n
         self.first_violation = math.inf
         self.tracked = 0
-        self.worst: list[torch.Tensor] = []  # per path: max over channels of |x|/kc and |ξ|/kb
+        self.worst: list[torch.Tensor] = []  # per batch: its largest max-over-channels |x|/kc and |ξ|/kb
+        self.hits = 0  # worst ratios >= 1
         self.bridge = None
         self.T = 0.0
         self.Tl = 0.0
 
-    def add(self, res: cfc_torch.Result, i: int | None) -> None:
-        def sel(t: torch.Tensor) -> torch.Tensor:
-            return t if i is None else t[i]
-
-        viol = sel(res.violated)
-        self.paths += viol.numel()
-        self.k += int(viol.sum())
-        self.failed += int(sel(res.failed).sum())
-        # Tracking and effort over the paths that did not fail (a failed path's integrals stop
-        # at its failure time), like Result.metrics.
-        ok = ~sel(res.failed)
-        self.tracked += int(ok.sum())
+    def fold(self, p: _Part) -> None:
+        self.paths += p.paths
+        self.k += p.k
+        self.failed += p.failed
+        self.tracked += p.tracked
         for name in self.sums:
-            v = sel(getattr(res, name)).to(torch.float64)
-            self.sums[name] += float(torch.where(ok, v, torch.zeros_like(v)).sum())
-        worst = torch.maximum(sel(res.peak_x).max(dim=-1).values, sel(res.peak_xi).max(dim=-1).values)
-        self.worst.append(worst.detach().to(torch.float64).flatten().cpu())
+            self.sums[name] += p.sums[name]
+        self.worst.append(torch.tensor(p.top, dtype=torch.float64))
+        self.hits += p.hits
         for name in self.max:
-            self.max[name] = max(self.max[name], float(sel(getattr(res, name)).max()))
-        px = sel(res.peak_x).max(dim=0).values.tolist()
-        pxi = sel(res.peak_xi).max(dim=0).values.tolist()
-        self.peak_x = [max(a, b) for a, b in zip(self.peak_x, px, strict=True)]
-        self.peak_xi = [max(a, b) for a, b in zip(self.peak_xi, pxi, strict=True)]
-        self.first_violation = min(self.first_violation, float(sel(res.t_violated).min()))
-        if res.bridge_crossing is not None:
-            bc = sel(res.bridge_crossing)
-            extra = float(torch.where(viol, torch.zeros_like(bc), bc).sum())
-            self.bridge = extra + (self.bridge or 0.0)
-        self.T = res.steps * res.dt
-        self.Tl = res.late_duration
+            self.max[name] = max(self.max[name], p.max[name])
+        self.peak_x = [max(a, b) for a, b in zip(self.peak_x, p.peak_x, strict=True)]
+        self.peak_xi = [max(a, b) for a, b in zip(self.peak_xi, p.peak_xi, strict=True)]
+        self.first_violation = min(self.first_violation, p.first_violation)
+        if p.bridge is not None:
+            self.bridge = p.bridge + (self.bridge or 0.0)
+        self.T = p.T
+        self.Tl = p.Tl
 
     def top(self, count: int) -> list[float]:
         """The `count` largest per-path worst ratios, largest first."""
@@ -237,9 +288,8 @@ class _Accumulator:
         if self.paths < 100:
             return None
         k = cfc_torch.stats.tail_k(self.paths)
-        hits = int(sum(int((w >= 1.0).sum()) for w in self.worst))
         # Every ratio at or beyond the bound, too: past k of them their count is the estimate.
-        return cfc_torch.tail_exceedance(self.top(max(k + 1, hits)), self.paths, k=k)
+        return cfc_torch.tail_exceedance(self.top(max(k + 1, self.hits)), self.paths, k=k)
 
     def metrics(self) -> dict[str, Any]:
         n = max(self.paths, 1)
@@ -290,12 +340,48 @@ def relook(report: VerificationReport, looks: int) -> VerificationReport:
     return dataclasses.replace(report, looks=looks, confidence_effective=conf, upper=upper, verified=ok, reason=why)
 
 
+def _simulate_batch(scenario: Scenario, candidates: list[Gains], active: list[int], *, batch: int, seed: int,
+                    paths: int, t_final: float, dt: float, dtype: torch.dtype, s: VerificationSettings, keep: int,
+                    tag: str) -> dict[str, Any]:
+    """One batch of the active candidates as one population: the record every rank folds."""
+    pop = Gains.stack([candidates[i] for i in active]) if len(active) > 1 else candidates[active[0]]
+    with torch.no_grad(), warnings.catch_warnings():
+        # The infeasibility (if overridden) is reported once, in the report's warnings.
+        warnings.simplefilter("ignore", ScenarioWarning)
+        res = cfc_torch.simulate(scenario, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed, dtype=dtype,
+                                 record_every=None, brownian_bridge=s.brownian_bridge, compile=s.compile)
+    parts = {str(i): asdict(_Part.of(res, slot if len(active) > 1 else None, keep)) for slot, i in enumerate(active)}
+    return {"batch": batch, "seed": seed, "paths": paths, "active": list(active), "engine": res.engine, "key": tag,
+            "parts": parts}
+
+
+def _open_ledger(ledger: str | os.PathLike | None, key: dict[str, Any], role: str,
+                 group: Any) -> tuple[Ledger | None, list[dict[str, Any]]]:
+    """(the ledger on rank 0, else None; the records every rank replays). LedgerError on every rank."""
+    folder = current_folder()
+    path = ledger if ledger is not None else (path_in(folder, key) if folder is not None and role == "verify" else None)
+    if path is None:
+        return None, []
+    book, err = None, None
+    if distributed.is_main(group):
+        try:
+            book = Ledger.open(path, key)
+        except LedgerError as exc:
+            err = str(exc)
+    records, err = distributed.broadcast(([] if book is None else book.records, err), group)
+    if err is not None:
+        raise LedgerError(err)
+    return book, records
+
+
 def verify_population(
     scenario: Scenario,
     candidates: list[Gains],
     settings: VerificationSettings = VerificationSettings(),
     *,
     progress: Callable[[int, int], None] | None = None,
+    group: Any = None,
+    ledger: str | os.PathLike | None = None,
 ) -> list[VerificationReport]:
     """Verify several candidates on the same held-out noise (one population per batch).
 
@@ -304,9 +390,17 @@ def verify_population(
         candidates: gains without population dimension.
         settings: see VerificationSettings.
         progress: called as progress(paths_done, paths_total) after each batch.
+        group: a torch.distributed process group to share the batches with (None: the default
+            group when torchrun launched the process, else this process alone). Rank r
+            simulates batches r, r + K, ... of each round of K; every rank folds all of them
+            in batch order, so every rank returns the reports one process returns, to the bit.
+        ledger: a file that keeps the finished batches (tuning.ledger): batches already in it
+            are folded from it, not simulated; new ones are appended (by rank 0). None: no
+            ledger, unless a `tuning.ledger.ledgers_in` block is active and role is "verify".
 
     Returns:
-        One VerificationReport per candidate, in order.
+        One VerificationReport per candidate, in order. Raises LedgerError for a ledger of
+        another verification, tuning.distributed.RankFailure if another rank fails.
     """
     s = settings
     t_final = scenario.t_final if s.t_final is None else s.t_final
@@ -321,26 +415,24 @@ def verify_population(
     stopped = [False] * len(candidates)
     seeds_used: list[int] = []
     engine = ""
+    key = verification_key(scenario, candidates, s, t_final=t_final, dt=dt)
+    tag = key_id(key)
+    book, replay = _open_ledger(ledger, key, s.role, group)
+    me, ranks = distributed.rank(group), distributed.world_size(group)
+    keep = max(10, cfc_torch.stats.tail_k(s.paths) + 1)  # worst ratios per batch that `tail` can need
+    seeds = s.seeds()
     t0 = time.perf_counter()
     done = 0
     if progress is not None:
         progress(0, s.paths)
-    for j, noise_seed in enumerate(s.seeds()):
-        m = min(s.batch, s.paths - j * s.batch)
-        if not active:
-            break
-        pop = Gains.stack([candidates[i] for i in active]) if len(active) > 1 else candidates[active[0]]
-        with torch.no_grad(), warnings.catch_warnings():
-            # The infeasibility (if overridden) is reported once, in the report's warnings.
-            warnings.simplefilter("ignore", ScenarioWarning)
-            res = cfc_torch.simulate(scenario, pop, t_final=t_final, dt=dt, n_paths=m, seed=noise_seed, dtype=dtype,
-                                     record_every=None, brownian_bridge=s.brownian_bridge,
-                                     compile=s.compile)
-        seeds_used.append(noise_seed)
-        engine = res.engine
-        for slot, i in enumerate(active):
-            acc[i].add(res, slot if len(active) > 1 else None)
-        done += m
+
+    def fold(rec: dict[str, Any]) -> None:
+        nonlocal engine, done
+        for i in active:
+            acc[i].fold(_Part(**rec["parts"][str(i)]))
+        seeds_used.append(rec["seed"])
+        engine = rec["engine"]
+        done += rec["paths"]
         if progress is not None:
             progress(done, s.paths)
         if s.early_stop:
@@ -349,6 +441,34 @@ def verify_population(
                 if clopper_pearson_upper(acc[i].k, s.paths, conf) > s.level:
                     active.remove(i)
                     stopped[i] = acc[i].paths < s.paths
+
+    for rec in replay:
+        if rec["active"] != active:
+            raise LedgerError(f"ledger {ledger}: batch {rec['batch']} ran candidates {rec['active']}, where this "
+                              f"verification runs {active}; delete the file")
+        fold(rec)
+    j = len(replay)  # the next batch to fold
+    while j < len(seeds) and active:
+        # A round: ranks simulate batches j, ..., j + ranks - 1 with the active set as it stands;
+        # every rank folds them in order. A batch that early stopping would have run with fewer
+        # candidates (one process drops them before the next batch) is left for the next round.
+        b = j + me
+        mine = None
+        if b < len(seeds):
+            mine = _simulate_batch(scenario, candidates, active, batch=b, seed=seeds[b],
+                                   paths=min(s.batch, s.paths - b * s.batch), t_final=t_final, dt=dt, dtype=dtype,
+                                   s=s, keep=keep, tag=tag)
+        for r, rec in enumerate(distributed.gather(mine, group)):
+            if rec is not None and rec["key"] != tag:
+                raise distributed.RankFailure(
+                    f"rank {r} of {ranks} verified other candidates or settings than rank {me}: the ranks' inputs "
+                    "diverged (run every rank with the same command, software and kind of hardware)")
+            if rec is None or not active or rec["active"] != active:
+                break
+            fold(rec)
+            if book is not None:
+                book.append(rec)
+            j += 1
     wall = time.perf_counter() - t0
     out = []
     for i, a in enumerate(acc):
@@ -366,8 +486,9 @@ def verify_population(
 
 
 def verify(scenario: Scenario, gains: Gains, settings: VerificationSettings = VerificationSettings(), *,
-           progress: Callable[[int, int], None] | None = None) -> VerificationReport:
+           progress: Callable[[int, int], None] | None = None, group: Any = None,
+           ledger: str | os.PathLike | None = None) -> VerificationReport:
     """Verify one candidate (see verify_population)."""
     if gains.population is not None:
         raise ValueError("verify takes one candidate; use verify_population for several")
-    return verify_population(scenario, [gains], settings, progress=progress)[0]
+    return verify_population(scenario, [gains], settings, progress=progress, group=group, ledger=ledger)[0]
