@@ -10,6 +10,9 @@
 unless --tune-horizon is shorter). Exit codes: 0 verified, 3 finished but not verified, 2 bad
 input (with a message), 130 Ctrl-C (cfc-tune: checkpoint saved; the same command with
 --resume continues it and gives the result an uninterrupted run would have given).
+Under torchrun both commands share their batches over the ranks and give the same result
+(docs/scaling.md); there 1 means that a rank failed, and "not verified" exits 0 (torchrun
+takes every nonzero code for a failure, and would restart a finished job on it).
 
 Precedence of settings: built-in defaults < the --config file < command-line flags.
 """
@@ -30,6 +33,7 @@ import torch
 import cfc_torch
 from cfc_torch import Gains
 
+from . import distributed
 from .config import Config, ConfigError, load_config, preset_scenario
 from .cost import CostWeights
 from .io import write_json
@@ -324,6 +328,8 @@ def tune_main(argv: list[str] | None = None) -> int:
     args = _tune_parser().parse_args(argv)
     torch.set_num_threads(max(1, args.threads))
     try:
+        distributed.setup()  # under torchrun: join the group; rank 0 alone prints and writes
+        distributed.mute_other_ranks()
         job = _build_job(args, argv)
         check_feasible(job.scenario, job.scenario.t_final, job.settings.allow_infeasible)
     except (ValueError, SeedError) as exc:  # ConfigError, ParamError, CFCError, InfeasibleScenarioError ...
@@ -359,7 +365,8 @@ def tune_main(argv: list[str] | None = None) -> int:
         phase_bars[name].update(done)
 
     try:
-        res = run_job(job, resume=args.resume, progress=progress, phase_progress=phase)
+        restart = distributed.restarted() and (job.out / "checkpoint.pt").exists()  # torchrun --max-restarts
+        res = run_job(job, resume=args.resume or restart, progress=progress, phase_progress=phase)
     except TuningInterrupted as exc:
         bar.close()
         print(f"\ninterrupted after iteration {exc.iteration}; checkpoint saved to {exc.checkpoint}.\n"
@@ -375,6 +382,8 @@ def tune_main(argv: list[str] | None = None) -> int:
         return _interrupted()
     except (RunError, ParamError, ConfigError) as exc:
         return _fail(str(exc))
+    except distributed.RankFailure as exc:
+        return distributed.report_failure(exc)
     payload = res.payload
     print(res.table)
     print()
@@ -383,7 +392,7 @@ def tune_main(argv: list[str] | None = None) -> int:
     print(("VERIFIED: " if payload["verified"] else "NOT VERIFIED: ") + payload["verification"]["reason"]
           + f" [returned: {payload['selected']}]")
     print(f"wrote {job.out / 'gains.json'}, {job.out / 'history.csv'}, {job.out / 'report.txt'}")
-    if args.plots:
+    if args.plots and distributed.is_main():
         from .plots import plot_history, plot_trajectories
         from .seeds import seed_for
 
@@ -393,7 +402,7 @@ def tune_main(argv: list[str] | None = None) -> int:
         if payload["history"]:
             plot_history(payload["history"], job.out / "history.png")
         print(f"wrote {job.out / 'trajectories.png'}, {job.out / 'history.png'}")
-    return res.exit_code
+    return distributed.exit_code(res.exit_code)
 
 
 # ---------------------------------------------------------------------------- cfc-verify
@@ -411,6 +420,8 @@ def _verify_parser() -> argparse.ArgumentParser:
     p.add_argument("--early-stop", action="store_true", help="stop once the bound can no longer reach the level")
     p.add_argument("--compare-paper", action="store_true", help="run the paper gains on the same noise, print a table")
     p.add_argument("--json", type=Path, help="write the report(s) to this JSON file")
+    p.add_argument("--ledger", type=Path, help="keep each finished batch in this file; rerun with it to continue "
+                   "an interrupted verification (same result as an uninterrupted one)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -421,6 +432,8 @@ def verify_main(argv: list[str] | None = None) -> int:
     args = _verify_parser().parse_args(argv)
     torch.set_num_threads(max(1, args.threads))
     try:
+        distributed.setup()  # under torchrun: join the group; rank 0 alone prints and writes
+        distributed.mute_other_ranks()
         cfg = load_config(args.config) if args.config else None
         scenario, _ = _resolve_scenario(args, cfg)
         gains, meta = _load_gains_file(args.gains)
@@ -456,11 +469,14 @@ def verify_main(argv: list[str] | None = None) -> int:
     print(f"cfc-verify: {args.gains} on {scenario.name}, {vs.paths} paths of {scenario.t_final:g} s "
           f"(dt {scenario.dt:g}, {vs.dtype}), seed {seed}", file=sys.stderr)
     try:
-        reports = verify_population(scenario, list(cands.values()), vs, progress=lambda d, t: bar.update(d))
+        reports = verify_population(scenario, list(cands.values()), vs, progress=lambda d, t: bar.update(d),
+                                    ledger=args.ledger)
     except KeyboardInterrupt:
         bar.close()
         print("\ninterrupted", file=sys.stderr)
         return _interrupted()
+    except distributed.RankFailure as exc:
+        return distributed.report_failure(exc)
     except ValueError as exc:
         return _fail(str(exc))
     by_name = dict(zip(cands, reports, strict=True))
@@ -471,11 +487,11 @@ def verify_main(argv: list[str] | None = None) -> int:
     if rep.bridge_expected_extra is not None:
         print(f"Brownian bridge: about {rep.bridge_expected_extra:.3g} more paths may cross between steps "
               "(SPEC §6 counts violations at the steps)")
-    if args.json:
+    if args.json and distributed.is_main():
         write_json(args.json, {"scenario": scenario.name, "gains_file": str(args.gains),
                                "command": shlex.join(["cfc-verify", *argv]),
                                "reports": {k: r.to_dict() for k, r in by_name.items()}})
-    return EXIT_VERIFIED if rep.verified else EXIT_NOT_VERIFIED
+    return distributed.exit_code(EXIT_VERIFIED if rep.verified else EXIT_NOT_VERIFIED)
 
 
 if __name__ == "__main__":  # pragma: no cover

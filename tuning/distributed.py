@@ -52,6 +52,7 @@ __all__ = [
     "barrier",
     "batches_of",
     "broadcast",
+    "exit_code",
     "gather",
     "is_main",
     "launched",
@@ -150,6 +151,16 @@ def _teardown() -> None:
     if dist.is_initialized():
         with contextlib.suppress(Exception):  # a group broken by a dead rank: the process exits anyway
             dist.destroy_process_group()
+
+
+def exit_code(code: int) -> int:
+    """The exit code to return: under torchrun, "finished, not verified" (3) becomes 0.
+
+    torchrun counts every nonzero exit of a worker as a failure: it would print a failure
+    report, exit 1 and, with --max-restarts, start the finished job again. Under torchrun the
+    verdict is in the printed line and the JSON; other codes (bad input, Ctrl-C) stay.
+    """
+    return 0 if code == 3 and "TORCHELASTIC_RUN_ID" in os.environ else code
 
 
 def restarted() -> bool:

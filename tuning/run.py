@@ -8,6 +8,7 @@ to the output folder (all atomically):
                     history, command line, seeds, versions, settings
     history.csv     one row per iteration
     report.txt      the tuned-versus-paper table
+    ledger/         the held-out verification's finished batches (tuning.ledger), for --resume
 """
 
 from __future__ import annotations
@@ -27,9 +28,10 @@ import cfc_torch
 from cfc_torch import Gains, Scenario
 from cfc_torch.gains import default_zeta_m
 
-from . import __version__
+from . import __version__, distributed
 from .cost import CostWeights
 from .io import atomic_write_text, jsonable, load_checkpoint, save_checkpoint, write_csv, write_json
+from .ledger import ledgers_in
 from .optimise import (
     FinalOutcome,
     TunerSettings,
@@ -165,8 +167,10 @@ def run_job(
     out.mkdir(parents=True, exist_ok=True)
 
     def save() -> None:
-        save_checkpoint(ckpt_path, ckpt)
+        if distributed.is_main():  # under torchrun every rank holds the same state; rank 0 writes
+            save_checkpoint(ckpt_path, ckpt)
 
+    distributed.barrier()  # every rank has looked at the folder before rank 0 writes to it
     if not resume:
         save()  # from here on the folder belongs to this job, and --resume can continue it
 
@@ -216,12 +220,13 @@ def run_job(
         refs = dict(job.references)
         if rs_info is not None:
             refs["random search"] = Gains.from_dict(rs_info["gains"])
-        outcome = select_and_verify(
-            job.scenario, result.gains, source=result.source, start=space.start,
-            start_passed_check=result.start_passed_check, references=refs, verification=job.verification,
-            weights=job.weights,
-            progress=(lambda d, t: phase_progress("verification", d, t)) if phase_progress else None,
-        )
+        with ledgers_in(out / "ledger"):  # finished held-out batches survive an interruption
+            outcome = select_and_verify(
+                job.scenario, result.gains, source=result.source, start=space.start,
+                start_passed_check=result.start_passed_check, references=refs, verification=job.verification,
+                weights=job.weights,
+                progress=(lambda d, t: phase_progress("verification", d, t)) if phase_progress else None,
+            )
     except KeyboardInterrupt:
         raise TuningInterrupted(result.state["iteration"], str(ckpt_path)) from None
 
@@ -269,9 +274,10 @@ def run_job(
     }
     code = EXIT_VERIFIED if outcome.report.verified else EXIT_NOT_VERIFIED
     payload["exit_code"] = code
-    write_json(out / "gains.json", payload)
-    write_csv(out / "history.csv", result.history)
-    atomic_write_text(out / "report.txt", table + "\n\n" + gains_txt + "\n\n" + outcome.report.line() + "\n")
+    if distributed.is_main():
+        write_json(out / "gains.json", payload)
+        write_csv(out / "history.csv", result.history)
+        atomic_write_text(out / "report.txt", table + "\n\n" + gains_txt + "\n\n" + outcome.report.line() + "\n")
     ckpt["phase"] = "done"
     ckpt["final"] = jsonable(payload)  # JSON-like types only: the weights_only loader accepts them
     save()

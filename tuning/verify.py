@@ -423,17 +423,15 @@ def verify_population(
     seeds = s.seeds()
     t0 = time.perf_counter()
     done = 0
-    if progress is not None:
-        progress(0, s.paths)
 
-    def fold(rec: dict[str, Any]) -> None:
+    def fold(rec: dict[str, Any], report: bool = True) -> None:
         nonlocal engine, done
         for i in active:
             acc[i].fold(_Part(**rec["parts"][str(i)]))
         seeds_used.append(rec["seed"])
         engine = rec["engine"]
         done += rec["paths"]
-        if progress is not None:
+        if progress is not None and report:
             progress(done, s.paths)
         if s.early_stop:
             # Stop a candidate once even a clean remainder could not bring its bound to the level.
@@ -446,7 +444,9 @@ def verify_population(
         if rec["active"] != active:
             raise LedgerError(f"ledger {ledger}: batch {rec['batch']} ran candidates {rec['active']}, where this "
                               f"verification runs {active}; delete the file")
-        fold(rec)
+        fold(rec, report=False)
+    if progress is not None:
+        progress(done, s.paths)  # 0, or where the ledger stopped
     j = len(replay)  # the next batch to fold
     while j < len(seeds) and active:
         # A round: ranks simulate batches j, ..., j + ranks - 1 with the active set as it stands;
@@ -465,9 +465,9 @@ def verify_population(
                     "diverged (run every rank with the same command, software and kind of hardware)")
             if rec is None or not active or rec["active"] != active:
                 break
-            fold(rec)
             if book is not None:
-                book.append(rec)
+                book.append(rec)  # before the progress callback in fold, where a Ctrl-C may land
+            fold(rec)
             j += 1
     wall = time.perf_counter() - t0
     out = []
