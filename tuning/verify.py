@@ -355,6 +355,66 @@ def _simulate_batch(scenario: Scenario, candidates: list[Gains], active: list[in
             "parts": parts}
 
 
+class _Tally:
+    """The candidates' accumulators, fed batch records in batch order, with early stopping."""
+
+    def __init__(self, n: int, count: int, s: VerificationSettings) -> None:
+        self.s = s
+        self.acc = [_Accumulator(n) for _ in range(count)]
+        self.active = list(range(count))
+        self.stopped = [False] * count
+        self.seeds: list[int] = []
+        self.engine = ""
+        self.done = 0
+
+    def fold(self, rec: dict[str, Any], where: str = "") -> None:
+        """Add one batch's record (it must have run the active candidates)."""
+        if rec["active"] != self.active:
+            raise LedgerError(f"{where}: batch {rec['batch']} ran candidates {rec['active']}, where this verification "
+                              f"runs {self.active} there; delete the file")
+        for i in self.active:
+            self.acc[i].fold(_Part(**rec["parts"][str(i)]))
+        self.seeds.append(rec["seed"])
+        self.engine = rec["engine"]
+        self.done += rec["paths"]
+        s = self.s
+        if s.early_stop:
+            # Stop a candidate once even a clean remainder could not bring its bound to the level.
+            for i in list(self.active):
+                if clopper_pearson_upper(self.acc[i].k, s.paths, s.effective_confidence) > s.level:
+                    self.active.remove(i)
+                    self.stopped[i] = self.acc[i].paths < s.paths
+
+
+def _rounds(tally: _Tally, n_batches: int, simulate: Callable[[int, list[int]], dict[str, Any]], *, tag: str,
+            book: Ledger | None, group: Any, progress: Callable[[], None] | None) -> None:
+    """Simulate and fold the batches the tally lacks, shared over the group's K ranks.
+
+    A round: rank r simulates batch j + r with the active candidates as they stand, and every
+    rank folds the round's batches in order, as one process folds them. A batch that one
+    process would have run with fewer candidates (early stopping dropped some after an earlier
+    batch of the round) is not folded but simulated again in the next round, since a
+    population's results may differ in the last bits from those of a smaller one.
+    """
+    me, ranks = distributed.rank(group), distributed.world_size(group)
+    j = len(tally.seeds)  # the next batch to fold
+    while j < n_batches and tally.active:
+        mine = simulate(j + me, list(tally.active)) if j + me < n_batches else None
+        for r, rec in enumerate(distributed.gather(mine, group)):
+            if rec is not None and rec["key"] != tag:
+                raise distributed.RankFailure(
+                    f"rank {r} of {ranks} verified other candidates or settings than rank {me}: the ranks' inputs "
+                    "diverged (run every rank with the same command, software and kind of hardware)")
+            if rec is None or rec["active"] != tally.active:
+                break
+            if book is not None:
+                book.append(rec)  # before the progress callback, where a Ctrl-C may land
+            tally.fold(rec)
+            j += 1
+            if progress is not None:
+                progress()
+
+
 def _open_ledger(ledger: str | os.PathLike | None, key: dict[str, Any], role: str,
                  group: Any) -> tuple[Ledger | None, list[dict[str, Any]]]:
     """(the ledger on rank 0, else None; the records every rank replays). LedgerError on every rank."""
@@ -410,65 +470,26 @@ def verify_population(
         raise ValueError("verify_population needs at least one candidate")
     dtype = torch.float64 if s.dtype == "float64" else torch.float32
     conf = s.effective_confidence
-    acc = [_Accumulator(scenario.n) for _ in candidates]
-    active = list(range(len(candidates)))
-    stopped = [False] * len(candidates)
-    seeds_used: list[int] = []
-    engine = ""
     key = verification_key(scenario, candidates, s, t_final=t_final, dt=dt)
     tag = key_id(key)
     book, replay = _open_ledger(ledger, key, s.role, group)
-    me, ranks = distributed.rank(group), distributed.world_size(group)
+    tally = _Tally(scenario.n, len(candidates), s)
     keep = max(10, cfc_torch.stats.tail_k(s.paths) + 1)  # worst ratios per batch that `tail` can need
     seeds = s.seeds()
     t0 = time.perf_counter()
-    done = 0
-
-    def fold(rec: dict[str, Any], report: bool = True) -> None:
-        nonlocal engine, done
-        for i in active:
-            acc[i].fold(_Part(**rec["parts"][str(i)]))
-        seeds_used.append(rec["seed"])
-        engine = rec["engine"]
-        done += rec["paths"]
-        if progress is not None and report:
-            progress(done, s.paths)
-        if s.early_stop:
-            # Stop a candidate once even a clean remainder could not bring its bound to the level.
-            for i in list(active):
-                if clopper_pearson_upper(acc[i].k, s.paths, conf) > s.level:
-                    active.remove(i)
-                    stopped[i] = acc[i].paths < s.paths
-
     for rec in replay:
-        if rec["active"] != active:
-            raise LedgerError(f"ledger {ledger}: batch {rec['batch']} ran candidates {rec['active']}, where this "
-                              f"verification runs {active}; delete the file")
-        fold(rec, report=False)
+        tally.fold(rec, where=f"ledger {book.path if book is not None else ledger}")
     if progress is not None:
-        progress(done, s.paths)  # 0, or where the ledger stopped
-    j = len(replay)  # the next batch to fold
-    while j < len(seeds) and active:
-        # A round: ranks simulate batches j, ..., j + ranks - 1 with the active set as it stands;
-        # every rank folds them in order. A batch that early stopping would have run with fewer
-        # candidates (one process drops them before the next batch) is left for the next round.
-        b = j + me
-        mine = None
-        if b < len(seeds):
-            mine = _simulate_batch(scenario, candidates, active, batch=b, seed=seeds[b],
-                                   paths=min(s.batch, s.paths - b * s.batch), t_final=t_final, dt=dt, dtype=dtype,
-                                   s=s, keep=keep, tag=tag)
-        for r, rec in enumerate(distributed.gather(mine, group)):
-            if rec is not None and rec["key"] != tag:
-                raise distributed.RankFailure(
-                    f"rank {r} of {ranks} verified other candidates or settings than rank {me}: the ranks' inputs "
-                    "diverged (run every rank with the same command, software and kind of hardware)")
-            if rec is None or not active or rec["active"] != active:
-                break
-            if book is not None:
-                book.append(rec)  # before the progress callback in fold, where a Ctrl-C may land
-            fold(rec)
-            j += 1
+        progress(tally.done, s.paths)  # 0, or where the ledger stopped
+
+    def simulate(b: int, active: list[int]) -> dict[str, Any]:
+        return _simulate_batch(scenario, candidates, active, batch=b, seed=seeds[b],
+                               paths=min(s.batch, s.paths - b * s.batch), t_final=t_final, dt=dt, dtype=dtype, s=s,
+                               keep=keep, tag=tag)
+
+    _rounds(tally, len(seeds), simulate, tag=tag, book=book, group=group,
+            progress=None if progress is None else lambda: progress(tally.done, s.paths))
+    acc, stopped, seeds_used, engine = tally.acc, tally.stopped, tally.seeds, tally.engine
     wall = time.perf_counter() - t0
     out = []
     for i, a in enumerate(acc):
