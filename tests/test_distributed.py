@@ -43,7 +43,7 @@ COMMON = textwrap.dedent("""
     HOT = cfc_torch.Gains.uniform(3, c=20.0, a=2.0, gamma=1.0, sigma=0.1, zeta=20.0)  # violates within 0.1 s
     CASES = {
         # 5 batches (the last of 10 paths) over 2 ranks: the last round leaves rank 1 without a batch.
-        "population": ([EX1.paper_gains, HOT], VerificationSettings(paths=90, batch=20, t_final=0.3, seed=3)),
+        "population": ([EX1.paper_gains, HOT], VerificationSettings(paths=110, batch=25, t_final=0.3, seed=3)),
         # HOT stops early after batch 0; rank 1's batch 1 ran with it and runs again without it.
         "early_stop": ([SAFE, HOT, EX1.paper_gains], VerificationSettings(paths=80, batch=20, t_final=0.3, seed=1,
                                                                         early_stop=True, level=0.05,
@@ -148,6 +148,24 @@ def test_importing_tuning_initialises_no_process_group():
     assert res.stdout.strip() == "False"
 
 
+def test_the_kept_worst_ratios_give_the_tail_and_top_of_all_paths(ex1):
+    """Batches keep only their largest ratios; the tail estimate and top 10 are those of every path."""
+    hot = cfc_torch.Gains.uniform(3, c=20.0, a=2.0, gamma=1.0, sigma=0.1, zeta=20.0)  # most paths violate
+    s = VerificationSettings(paths=120, batch=40, t_final=0.2, seed=2)
+    reps = verify_population(ex1, [SAFE, hot], s)
+    worst: list[list[float]] = [[], []]
+    for seed in s.seeds():
+        r = cfc_torch.simulate(ex1, cfc_torch.Gains.stack([SAFE, hot]), t_final=0.2, n_paths=40, seed=seed,
+                               record_every=None)
+        w = torch.maximum(r.peak_x.max(dim=-1).values, r.peak_xi.max(dim=-1).values).to(torch.float64)
+        for i in range(2):
+            worst[i] += w[i].tolist()
+    assert sum(v >= 1 for v in worst[1]) > 11 > sum(v >= 1 for v in worst[0])  # both branches of the tail
+    for rep, w in zip(reps, worst, strict=True):
+        assert rep.worst_ratios == sorted(w, reverse=True)[:10]
+        assert rep.tail_probability == cfc_torch.tail_exceedance(w, 120)
+
+
 # ---------------------------------------------------------------------------- the ledger (one process)
 def test_ledger_resume_equals_an_uninterrupted_run(ex1, tmp_path):
     s = VerificationSettings(paths=120, batch=30, t_final=0.4, seed=4)
@@ -201,11 +219,18 @@ def test_ledgers_in_keeps_one_file_per_held_out_verification(ex1, tmp_path):
 
 # ---------------------------------------------------------------------------- two ranks
 TWO_RANK_WORKER = """
+import tuning.verify
 from tuning import distributed
 from tuning.cost import CostWeights, cost
+V = sys.modules["tuning.verify"]
+real, calls = V._simulate_batch, []
+V._simulate_batch = lambda *a, **k: calls.append(k["batch"]) or real(*a, **k)
 assert distributed.setup()
-out = {"rank": distributed.rank(), "world": distributed.world_size(),
-       "reports": {k: [strip(r) for r in verify_population(EX1, c, s)] for k, (c, s) in CASES.items()}}
+out = {"rank": distributed.rank(), "world": distributed.world_size(), "reports": {}, "batches": {}}
+for name, (c, s) in CASES.items():
+    calls.clear()
+    out["reports"][name] = [strip(r) for r in verify_population(EX1, c, s)]
+    out["batches"][name] = list(calls)
 # The weighted gradient mean: 7 paths of one noise tensor split 4 + 3 over the ranks.
 eps = cfc_torch.noise.make_noise(50, 7, 1, seed=11, dtype=torch.float64)
 theta = torch.tensor([2.0, 0.1], dtype=torch.float64)
@@ -247,9 +272,13 @@ def test_two_ranks_give_the_single_process_reports(two_ranks, case):
     assert [o["world"] for o in two_ranks] == [2, 2] and [o["rank"] for o in two_ranks] == [0, 1]
     for out in two_ranks:
         assert out["reports"][case] == ref  # counts, bound, first violation, metrics, tail, seeds: exact
+    simulated = {"population": [[0, 2, 4], [1, 3]], "one": [[0, 2], [1]],
+                 # round 1: batches 0, 1; HOT stops after 0, so batch 1 runs again in round 2 (with 2)
+                 "early_stop": [[0, 1, 3], [1, 2]]}[case]
+    assert [o["batches"][case] for o in two_ranks] == simulated
     if case == "population":
         assert 0 < ref[1]["violations"] < ref[1]["paths"] and ref[1]["metrics"]["first_violation_s"] is not None
-        assert ref[1]["tail_probability"] is None and len(ref[1]["worst_ratios"]) == 10
+        assert ref[0]["tail_probability"] is not None and len(ref[1]["worst_ratios"]) == 10
     if case == "early_stop":
         assert ref[1]["early_stopped"] and ref[1]["paths"] == 20 < ref[0]["paths"] == ref[2]["paths"] == 80
         assert ref[0]["bridge_expected_extra"] is not None
