@@ -14,10 +14,12 @@ The process counts alternate within each repeat, since the machine's speed drift
 
 Prints, per process count, the verification wall time (median, min-max over the repeats),
 the speed-up and efficiency (speed-up / K) of the medians against one process, the CPU time
-of all ranks together (what distributing adds in work: on a machine shared with other jobs the
-wall times also carry their load, printed per run on stderr) and the whole command's median
-wall time; and checks that every run counted the same violations and gave the same bound
-(the ranks must not change the answer).
+of all ranks together (what distributing adds in work) and of the slowest rank, the "CPU
+speed-up" (one process's CPU time over the slowest rank's: what the wall speed-up would be
+if every process had a core to itself), and the whole command's median wall time; and checks
+that every run counted the same violations and gave the same bound (the ranks must not
+change the answer). On a machine shared with other jobs the wall times carry their load
+(printed per run on stderr, with each run's figures).
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ def _worker(a: argparse.Namespace) -> None:
     wall = time.perf_counter() - t
     cpus = distributed.gather(cpu)
     if distributed.is_main():
-        print("RESULT " + json.dumps({"wall": wall, "cpu": sum(cpus), "violations": rep.violations,
+        print("RESULT " + json.dumps({"wall": wall, "cpu": sum(cpus), "cpu_max": max(cpus), "violations": rep.violations,
                                       "paths": rep.paths, "upper": rep.upper, "engine": rep.engine}), flush=True)
 
 
@@ -108,17 +110,20 @@ def main() -> None:
                   f"command {r['total']:.1f} s, load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
     answers = {(r["violations"], r["paths"], r["upper"]) for rs in runs.values() for r in rs}
     base = statistics.median(r["wall"] for r in runs[1])
+    base_cpu = statistics.median(r["cpu"] for r in runs[1])
     steps = round(a.horizon / 1e-3)
     print(f"cfc-verify job: paper example 1, {a.paths} paths of {a.horizon:g} s in batches of {a.batch}, "
           f"{'compiled' if a.compile else 'eager'}, float64, 1 thread per process; {a.repeats} repeats")
     print(f"{'procs':>5}  {'verify s (median, min-max)':>28}  {'speed-up':>8}  {'efficiency':>10}  "
-          f"{'M path-steps/s':>14}  {'CPU s, all ranks':>16}  {'command s':>9}")
+          f"{'M path-steps/s':>14}  {'CPU s: all ranks, slowest':>25}  {'CPU speed-up':>12}  {'command s':>9}")
     for k in procs:
         walls = [r["wall"] for r in runs[k]]
         med = statistics.median(walls)
         speed = base / med
         print(f"{k:>5}  {med:>12.2f} ({min(walls):>6.2f}-{max(walls):>6.2f})  {speed:>7.2f}x  {speed / k:>9.0%}  "
-              f"{a.paths * steps / med / 1e6:>14.2f}  {statistics.median(r['cpu'] for r in runs[k]):>16.2f}  "
+              f"{a.paths * steps / med / 1e6:>14.2f}  {statistics.median(r['cpu'] for r in runs[k]):>16.2f}, "
+              f"{statistics.median(r['cpu_max'] for r in runs[k]):>7.2f}  "
+              f"{base_cpu / statistics.median(r['cpu_max'] for r in runs[k]):>11.2f}x  "
               f"{statistics.median(r['total'] for r in runs[k]):>9.1f}")
     print("same answer on every run: " + ("yes" if len(answers) == 1 else f"NO: {sorted(answers)}")
           + f" ({runs[procs[0]][0]['violations']} of {a.paths} paths violate, engine {runs[procs[0]][0]['engine']})")
