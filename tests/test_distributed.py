@@ -327,20 +327,22 @@ KILL_WORKER = """
 import tuning.verify
 from tuning import distributed
 V = sys.modules["tuning.verify"]  # the module (the package's name `verify` is the function)
-from tuning.cli import verify_main
+from tuning.cli import tune_main, verify_main
 MODE = os.environ["FAULT_MODE"]
+FIRST_TRY = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") == "0"
 real, calls = V._simulate_batch, []
 def faulty(*a, **k):
     calls.append(1)
     if distributed.rank() == 1 and len(calls) == 2:
-        if MODE == "kill":
+        if MODE == "kill" or (MODE == "kill-once" and FIRST_TRY):
             os._exit(7)  # dies mid-verification, after its first batch
         if MODE == "hang":
             import time
             time.sleep(3600)
     return real(*a, **k)
 V._simulate_batch = faulty
-code = verify_main(os.environ["ARGS"].split())
+main = tune_main if os.environ.get("COMMAND") == "cfc-tune" else verify_main
+code = main(os.environ["ARGS"].split())
 sys.stdout = sys.__stdout__
 print(f"SIMULATED {len(calls)}")
 sys.exit(code)
@@ -387,6 +389,42 @@ def test_a_killed_rank_gives_a_clear_error_and_a_rerun_continues_from_the_ledger
     for name, rep in zip(("gains", "paper"), ref, strict=True):
         assert {**got[name], "wall_s": 0} == {**json.loads(json.dumps(rep.to_dict())), "wall_s": 0}
     assert [int(r.stdout.split("SIMULATED ")[1]) for r in second] == [1, 1]  # batches 2 and 3 only
+
+
+def _torchrun(tmp_path: Path, code: str, *, max_restarts: int = 0, **extra: str) -> subprocess.CompletedProcess:
+    script = tmp_path / f"torchrun_worker_{time.monotonic_ns()}.py"
+    script.write_text(COMMON + textwrap.dedent(code))
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                           f"--max-restarts={max_restarts}", "--monitor-interval=0.5", str(script)],
+                          env=_env(**extra), capture_output=True, text=True, timeout=LAUNCH_TIMEOUT, check=False)
+
+
+def test_torchrun_max_restarts_continues_cfc_verify_from_its_ledger(tmp_path, ex1):
+    """Rank 1 dies on the first try; torchrun starts both ranks again, which continue from the ledger."""
+    ledger, out = tmp_path / "ledger.jsonl", tmp_path / "out.json"
+    args = f"{_gains_file(tmp_path)} {FAULT_ARGS} --ledger {ledger} --json {out}"
+    res = _torchrun(tmp_path, KILL_WORKER, max_restarts=1, FAULT_MODE="kill-once", ARGS=args)
+    assert res.returncode == 0, res.stderr[-3000:]  # finished (not verified: 80 paths) on the second try
+    assert "SIMULATED 1" in res.stdout  # rank 0's second try: batch 2 only (0 and 1 from the ledger)
+    got = json.loads(out.read_text())["reports"]["gains"]
+    ref = verify_population(ex1, [SAFE], VerificationSettings(paths=80, batch=20, t_final=0.2, dt=ex1.dt, seed=0))
+    assert {**got, "wall_s": 0} == {**json.loads(json.dumps(ref[0].to_dict())), "wall_s": 0}
+
+
+@pytest.mark.slow
+def test_torchrun_max_restarts_resumes_cfc_tune(tmp_path):
+    """A restarted cfc-tune resumes from its checkpoint by itself and writes the uninterrupted run's gains."""
+    args = ("--preset paper-example-1 --iterations 1 --paths 4 --horizon 0.1 --check-every 1 --check-paths 40 "
+            "--verify-paths 60 --verify-batch 20 --no-progress --no-compile --out ")
+    one = subprocess.run([sys.executable, "-c", TUNE_MAIN, *(args + str(tmp_path / "one")).split()], env=_env(),
+                         capture_output=True, text=True, timeout=LAUNCH_TIMEOUT, check=False)
+    res = _torchrun(tmp_path, KILL_WORKER, max_restarts=1, FAULT_MODE="kill-once", COMMAND="cfc-tune",
+                    ARGS=args + str(tmp_path / "two"))
+    assert one.returncode in (0, 3) and res.returncode == 0, res.stderr[-3000:]
+    a, b = (json.loads((tmp_path / n / "gains.json").read_text()) for n in ("one", "two"))
+    for d in (a, b):
+        d.pop("command"), d.pop("argv")
+    assert _no_wall(a) == _no_wall(b)
 
 
 # ---------------------------------------------------------------------------- the command line under torchrun

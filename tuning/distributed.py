@@ -136,13 +136,32 @@ def setup() -> bool:
         backend = "cpu:gloo,cuda:nccl"
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
     try:
-        dist.init_process_group(backend, timeout=timeout)
+        dist.init_process_group(backend, timeout=timeout, **_attempt_store(world, me, timeout))
     except (RuntimeError, ValueError) as exc:
         raise LaunchError(f"rank {me} of {world} could not join the process group at "
                           f"{os.environ['MASTER_ADDR']}:{os.environ['MASTER_PORT']} ({_first_line(exc)}); "
                           "check that every rank was started with the same rendezvous") from exc
     atexit.register(_teardown)
     return True
+
+
+def _attempt_store(world: int, me: int, timeout: datetime.timedelta) -> dict[str, Any]:
+    """Under torchrun, init_process_group's arguments for a store of this attempt's own keys.
+
+    torchrun hands its workers the agent's TCPStore, which outlives a restart
+    (--max-restarts): a restarted rank may read a peer address the failed attempt left
+    there and fail to connect ("Connection refused"; pytorch/pytorch#135712). A prefix per
+    attempt (TORCHELASTIC_RESTART_COUNT, the same on every worker of a torchrun group) keeps
+    the attempts apart. Elsewhere: {} (env:// as usual).
+    """
+    import torch.distributed as dist
+
+    if os.environ.get("TORCHELASTIC_USE_AGENT_STORE", "").lower() != "true":
+        return {}
+    base = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), world, is_master=False,
+                         timeout=timeout)
+    attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")
+    return {"store": dist.PrefixStore(f"cfc_torch/attempt_{attempt}", base), "rank": me, "world_size": world}
 
 
 def _teardown() -> None:
