@@ -202,8 +202,25 @@ def test_ledger_of_another_verification_is_refused(ex1, tmp_path):
         verify_population(ex1, [ex1.paper_gains], s, ledger=path)
     other = tmp_path / "not_a_ledger.jsonl"
     other.write_text('{"x": 1}\n')
+    key = verification_key(ex1, [SAFE], s, t_final=0.2, dt=1e-3)
     with pytest.raises(LedgerError, match="is not a verification ledger"):
-        Ledger.open(other, verification_key(ex1, [SAFE], s, t_final=0.2, dt=1e-3))
+        Ledger.open(other, key)
+    with pytest.raises(LedgerError, match="cannot create it"):
+        Ledger.open(other / "ledger.jsonl", key)  # under a file
+
+
+def test_cfc_verify_refuses_another_verifications_ledger(tmp_path, capsys):
+    from tuning.cli import verify_main
+
+    gains = tmp_path / "gains.json"
+    gains.write_text(SAFE.to_json())
+    args = [str(gains), "--preset", "paper-example-1", "--horizon", "0.1", "--paths", "10", "--batch", "10",
+            "--no-compile", "--no-progress", "--ledger", str(tmp_path / "ledger.jsonl")]
+    assert verify_main(args) == 3
+    capsys.readouterr()
+    assert verify_main([*args, "--seed", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "error: ledger" in err and "belongs to another verification (differs in seed)" in err
 
 
 def test_ledgers_in_keeps_one_file_per_held_out_verification(ex1, tmp_path):

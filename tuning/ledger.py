@@ -111,7 +111,10 @@ class Ledger:
         """Open (or create) the ledger at `path` for `key`; LedgerError if it belongs to another key."""
         path = Path(path)
         if not path.exists():
-            atomic_write_text(path, json.dumps({"cfc_verification_ledger": FORMAT, "key": key}) + "\n")
+            try:
+                atomic_write_text(path, json.dumps({"cfc_verification_ledger": FORMAT, "key": key}) + "\n")
+            except OSError as exc:
+                raise LedgerError(f"ledger {path}: cannot create it ({exc.strerror}); give a writable path") from exc
             return cls(path, key, [])
         try:
             raw = path.read_bytes()

@@ -428,7 +428,7 @@ def _open_ledger(ledger: str | os.PathLike | None, key: dict[str, Any], role: st
             book = Ledger.open(path, key)
         except LedgerError as exc:
             err = str(exc)
-    records, err = distributed.broadcast(([] if book is None else book.records, err), group)
+    records, err = distributed.broadcast(([] if book is None else list(book.records), err), group)
     if err is not None:
         raise LedgerError(err)
     return book, records
