@@ -15,13 +15,16 @@ What the rest of `tuning` uses:
     weighted_mean_grad(grad, count)     the gradient of a mean cost over the union of the ranks'
                                         paths (for a minibatch split over ranks)
     path_slice(n)                       this rank's contiguous share of n minibatch paths
+    setup(), mute_other_ranks(),        for the command line: join the group, let rank 0 alone
+    report_failure(exc), exit_code(c)   print, and exit as torchrun expects
 
 A collective that fails (a rank died, or one is stuck past the timeout) raises `RankFailure`
 on the surviving ranks instead of hanging. The timeout is `CFC_DIST_TIMEOUT` seconds
 (default 600): the longest a rank may wait for the others in one collective, so it must
 exceed the time of one verification batch.
 
-Splitting a tuner's minibatch (the tuner's loop calls these; see docs/scaling.md): every
+Splitting a tuner's minibatch (tuning.optimise.tune runs the whole minibatch on every rank;
+this is how a loop splits it, see docs/scaling.md): every
 rank draws the union batch's noise ε (steps, paths, r) from the iteration's seed, simulates
 ``ε[:, path_slice(paths)]``, back-propagates its own mean cost, then replaces its gradient by
 ``weighted_mean_grad(theta.grad, count)``. The cost is a mean over paths (tuning.cost), so
@@ -80,7 +83,8 @@ class LaunchError(ValueError):
 
 
 class RankFailure(RuntimeError):
-    """A collective failed: another rank died, or did not answer within the timeout."""
+    """The ranks cannot finish together: one died, did not answer within the timeout, or
+    computed on other inputs than the others."""
 
 
 # ---------------------------------------------------------------------------- set-up
