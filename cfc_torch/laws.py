@@ -35,10 +35,15 @@ class ControllerOptions:
     Attributes:
         kb_rate_sign: +1 (default, derived; erratum E3) or -1 (as printed in (25), (39), (53)).
         m_hat: design constant m̂ > 0 standing for the unknown dead-zone slope in (53) (E5).
+        compensation: True (default) integrates the error compensation signals r_i of (26),
+            (40), (54); False holds r_i ≡ 0 (ṙ_i = 0, so ξ_i = z_i): filtered backstepping
+            without compensation, the comparison design of the paper's section V.A. The
+            scenario's initial r must then be 0 (Scenario checks it).
     """
 
     kb_rate_sign: float = 1.0
     m_hat: float = 1.0
+    compensation: bool = True
 
     def __post_init__(self) -> None:
         if self.kb_rate_sign not in (1.0, -1.0):
@@ -47,6 +52,8 @@ class ControllerOptions:
             )
         if not (self.m_hat > 0):
             raise ScenarioError(f"ControllerOptions.m_hat = {self.m_hat!r}; it must be > 0")
+        if not isinstance(self.compensation, bool):
+            raise ScenarioError(f"ControllerOptions.compensation = {self.compensation!r}; use True or False")
 
 
 class LawsOutput(NamedTuple):
@@ -177,8 +184,11 @@ def law_rows(
         wdots.append(wdot_i)
     v = alphas[n - 1] / options.m_hat
     # (26), (40), (54): compensation signals; the chain term uses w_{i+1} and r_{i+1} at step k.
-    for i in range(n - 1):
-        r_dot.append((w_full[i + 1] - alphas[i] + r[i + 1]) - c[i] * r[i])
-    r_dot.append(-c[n - 1] * r[n - 1])
+    if not options.compensation:  # r_i ≡ 0: no compensation (the scenario starts r at 0)
+        r_dot = [torch.zeros_like(ri) for ri in r]
+    else:
+        for i in range(n - 1):
+            r_dot.append((w_full[i + 1] - alphas[i] + r[i + 1]) - c[i] * r[i])
+        r_dot.append(-c[n - 1] * r[n - 1])
     return LawRows(xi=xi, K=K, alpha=alphas, v=v, wdot=wdots, r_dot=r_dot, theta_dot=theta_dot,
                    barrier_ok=barrier_ok)

@@ -108,6 +108,11 @@ class Scenario:
         if fuzzy_d != 4:
             raise ScenarioError(f"Scenario.fuzzy has centres for {fuzzy_d} inputs; the laws feed 4 (x_i, w_i, ẇ_i, ξ_i)")
         self.plant.check(self.initial.x[None, :].expand(2, n).clone())
+        if not self.options.compensation and bool((self.initial.r != 0).any()):
+            raise ScenarioError(
+                f"initial.r = {self.initial.r.tolist()} but options.compensation = False holds r ≡ 0; "
+                "start r at 0 (initial=InitialState(..., r=[0.0] * n)) or keep compensation=True"
+            )
         self._check_initial()
 
     @property

@@ -1,12 +1,15 @@
-"""Figures: trajectories of several gain sets against the bounds, and the cost history.
+"""Figures: trajectories of several gain sets against the bounds, the cost history, the paper's
+figures 2-7 as bands over paths, the filter comparison and the sensitivity bars.
 
 matplotlib is imported inside the functions only (the library and the CLI never need it).
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -14,7 +17,7 @@ import torch
 import cfc_torch
 from cfc_torch import Gains, Scenario
 
-__all__ = ["plot_history", "plot_trajectories"]
+__all__ = ["plot_comparison_errors", "plot_history", "plot_paper_figures", "plot_sensitivity", "plot_trajectories"]
 
 
 def plot_trajectories(
@@ -100,4 +103,185 @@ def plot_history(history: Sequence[Mapping[str, Any]], path: str | os.PathLike) 
     axes[2].set_xlabel("iteration")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------- bands over paths
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _band(ax, t, paths, colour: str, label: str, sample: int = 0) -> None:
+    """Median and 5-95 % band over paths of one signal, and one sample path.
+
+    Args:
+        t: (T',) times.  paths: (T', M) values.  sample: index of the sample path.
+    """
+    import numpy as np
+
+    lo, med, hi = np.quantile(paths, [0.05, 0.5, 0.95], axis=1)
+    ax.fill_between(t, lo, hi, color=colour, alpha=0.25, lw=0)
+    ax.plot(t, med, color=colour, lw=1.4, label=f"{label}: median, 5-95 %")
+    ax.plot(t, paths[:, sample], color=colour, lw=0.6, alpha=0.9, ls=":", label=f"{label}: sample path")
+
+
+def _bounds(ax, t, k, label: str) -> None:
+    ax.plot(t, k, "k--", lw=1, label=label)
+    ax.plot(t, -k, "k--", lw=1)
+
+
+def _save(fig, path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    fig.clf()
+
+
+def plot_paper_figures(
+    t,
+    traj: Mapping[str, Any],
+    designs: Sequence[str],
+    kc,
+    folder: str | os.PathLike,
+    *,
+    dead_zone: tuple[float, float] | None = None,
+    sample: int = 0,
+    title: str = "",
+) -> list[str]:
+    """The paper's figures 2-7 as bands over paths, one PNG each, every design on one axis.
+
+    Args:
+        t: (T',) times.
+        traj: numpy arrays, shape (T', D, M) for "xd", "u", "v" and (T', D, M, n) for "x",
+            "theta", "r" (D = len(designs), M paths, the same noise for every design).
+        designs: the D labels, e.g. ["paper", "tuned"].
+        kc: (T', n) constraints kc_i(t).
+        folder: where the PNGs go (created).
+        dead_zone: (c_l, c_r) drawn on the v panel of figure 7.
+        sample: index of the sample path (the same path, i.e. the same noise, for each design).
+        title: prefix of every figure title (e.g. the scenario and the number of paths).
+
+    Returns:
+        The paths written: fig2_x1.png, fig3_x2.png, fig4_x3.png, fig5_theta.png, fig6_r.png,
+        fig7_u_v.png.
+    """
+    plt = _pyplot()
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    n = traj["x"].shape[-1]
+    written = []
+
+    def fig_of(rows: int, name: str, caption: str):
+        fig, axes = plt.subplots(rows, 1, figsize=(9, 2.6 * rows + 0.6), sharex=True, squeeze=False)
+        fig.suptitle(f"{title}{caption}", fontsize=10)
+        written.append(str(out / name))
+        return fig, axes[:, 0]
+
+    # Fig. 2: x_1 against x_d under ±kc_1, and the tracking error.
+    fig, (ax, ax_e) = fig_of(2, "fig2_x1.png", "Fig. 2: output x_1 and reference x_d, constraint ±kc_1")
+    _bounds(ax, t, kc[:, 0], "±kc_1")
+    ax.plot(t, traj["xd"][:, 0, 0], "k", lw=1.2, label="x_d")
+    for d, name in enumerate(designs):
+        _band(ax, t, traj["x"][:, d, :, 0], colours[d], name, sample)
+        _band(ax_e, t, traj["x"][:, d, :, 0] - traj["xd"][:, d], colours[d], name, sample)
+    ax.set_ylabel("x_1")
+    ax_e.set_ylabel("e = x_1 - x_d")
+    ax.legend(fontsize=7, ncol=3, loc="upper right")
+    ax_e.set_xlabel("t [s]")
+    _save(fig, written[-1])
+    # Figs. 3-4 (and further states): x_i under ±kc_i.
+    for i in range(1, n):
+        fig, (ax,) = fig_of(1, f"fig{i + 2}_x{i + 1}.png", f"Fig. {i + 2}: state x_{i + 1}, constraint ±kc_{i + 1}")
+        _bounds(ax, t, kc[:, i], f"±kc_{i + 1}")
+        for d, name in enumerate(designs):
+            _band(ax, t, traj["x"][:, d, :, i], colours[d], name, sample)
+        ax.set_ylabel(f"x_{i + 1}")
+        ax.set_xlabel("t [s]")
+        ax.legend(fontsize=7, ncol=3, loc="upper right")
+        _save(fig, written[-1])
+    # Figs. 5-6: adaptive estimates and compensation signals, one panel per channel.
+    for key, num, sym, caption in (("theta", n + 2, "θ̂", "adaptive estimates"), ("r", n + 3, "r", "error compensation signals")):
+        fig, axes = fig_of(n, f"fig{num}_{key}.png", f"Fig. {num}: {caption} " + ", ".join(f"{sym}_{i + 1}" for i in range(n)))
+        for i, ax in enumerate(axes):
+            for d, name in enumerate(designs):
+                _band(ax, t, traj[key][:, d, :, i], colours[d], name, sample)
+            ax.set_ylabel(f"{sym}_{i + 1}")
+        axes[0].legend(fontsize=7, ncol=2, loc="upper right")
+        axes[-1].set_xlabel("t [s]")
+        _save(fig, written[-1])
+    # Fig. 7: the virtual control v (dead-zone input) and the actual control u.
+    fig, (ax_v, ax_u) = fig_of(2, f"fig{n + 4}_u_v.png", f"Fig. {n + 4}: control v (before the dead zone) and u")
+    for d, name in enumerate(designs):
+        _band(ax_v, t, traj["v"][:, d], colours[d], name, sample)
+        _band(ax_u, t, traj["u"][:, d], colours[d], name, sample)
+    if dead_zone is not None:
+        for c in dead_zone:
+            ax_v.axhline(c, color="k", lw=0.8, ls="--")
+    ax_v.set_ylabel("v")
+    ax_u.set_ylabel("u = D(v)")
+    ax_u.set_xlabel("t [s]")
+    ax_v.legend(fontsize=7, ncol=2, loc="upper right")
+    _save(fig, written[-1])
+    plt.close("all")
+    return written
+
+
+def plot_comparison_errors(t, errors: Mapping[str, Any], path: str | os.PathLike, *, title: str = "",
+                           sample: int = 0) -> None:
+    """Tracking error bands of several designs on the same noise, one panel per group.
+
+    Args:
+        t: (T',) times.
+        errors: {panel title: {variant label: (T', M) array of e = x_1 - x_d}}.
+    """
+    plt = _pyplot()
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, axes = plt.subplots(len(errors), 1, figsize=(9, 2.8 * len(errors) + 0.6), sharex=True, squeeze=False)
+    for ax, (panel, series) in zip(axes[:, 0], errors.items(), strict=True):
+        for k, (label, e) in enumerate(series.items()):
+            _band(ax, t, e, colours[k], label, sample)
+        ax.set_title(panel, fontsize=9)
+        ax.set_ylabel("e = x_1 - x_d")
+    axes[0, 0].legend(fontsize=7, ncol=2, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(title, fontsize=10)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_sensitivity(report: Mapping[str, Any], path: str | os.PathLike) -> None:
+    """Bars of d metric / d log p with their 95 % intervals, one panel per metric (a cfc-sensitivity report)."""
+    plt = _pyplot()
+    rows = report["sensitivity"]
+    labels = list(rows)
+    metrics = [k for k in ("rms_e_late", "rms_u", "risk") if all(k in r for r in rows.values())]
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 0.32 * len(labels) + 1.6), sharey=True,
+                             squeeze=False)
+    for ax, name in zip(axes[0], metrics, strict=True):
+        est, err = [], [[], []]
+        for k in labels:
+            e = rows[k][name]
+            e = math.nan if e is None else e
+            lo, hi = (math.nan if v is None else v for v in rows[k][f"{name}_ci"])
+            est.append(e)
+            err[0].append(max(e - lo, 0.0) if math.isfinite(lo) else 0.0)
+            err[1].append(max(hi - e, 0.0) if math.isfinite(hi) else 0.0)
+        colour = ["C1" if rows[k]["estimate_from"] == "central difference" else "C0" for k in labels]
+        ax.barh(range(len(labels)), est, xerr=err, color=colour, capsize=2)
+        ax.axvline(0.0, color="k", lw=0.6)
+        ax.set_title(f"d {name} / d log p", fontsize=9)
+        # Sensitivities span many decades (a_i, γ_i barely matter): a symmetric log axis.
+        big = max((abs(e) for e in est if math.isfinite(e)), default=1.0) or 1.0
+        ax.set_xscale("symlog", linthresh=1e-4 * big)
+    axes[0, 0].set_yticks(range(len(labels)), [k + (" *" if rows[k]["estimate_from"] == "central difference" else "")
+                                              for k in labels])
+    axes[0, 0].invert_yaxis()
+    fig.suptitle(f"{report.get('scenario', '')}: {report.get('paths')} paths of {report.get('t_final')} s "
+                 "(* central difference; others autodiff; bars: 95 % intervals)", fontsize=9)
+    _save(fig, path)
     plt.close(fig)
