@@ -2,12 +2,17 @@
 
 The paper claims its second-order fast command filter (13) with error compensation tracks
 better than first-order filtered backstepping without compensation signals (Hu and Liu, its
-ref. [21]). On the same held-out noise and the same gains this runs three designs:
+ref. [21]). On the same held-out noise and the same gains this runs the designs
 
     levant      the paper's design: Levant filter (13), explicit Euler, with compensation r_i
     first-order first-order filter τ ẇ_i = α_{i-1} - w_i (τ = --tau) with r_i ≡ 0
                 (ControllerOptions(compensation=False); r starts at 0 instead of table II's 0.1)
     implicit    the implicit (backward-Euler) Levant filter, with compensation
+
+and, to tell the two ingredients apart,
+
+    first-order-comp    first-order filter with compensation
+    levant-no-comp      Levant filter (13) with r_i ≡ 0
 
 each for the paper gains and for a second design (default: the shipped tuned gains of example 1,
 tuned for the paper's design, not for each variant), and tabulates rms_e_late, max |e|, the
@@ -16,11 +21,12 @@ Clopper-Pearson upper bound, rms u, and the paired difference of rms_e_late agai
 design, with 95 % intervals over paths (t intervals on means of per-path integrals, through
 sqrt for the rms values; the difference by the delta method on paired paths).
 
-    python examples/filter_comparison.py --out docs/comparison      # 1,000 paths of 30 s (a few minutes)
+    python examples/filter_comparison.py --plot --out docs/figures   # 1,000 paths of 30 s (~15 min, one core)
     python examples/filter_comparison.py --paths 8 --horizon 1 --no-compile --out runs/cmp-tiny
+    python examples/filter_comparison.py --variants first-order --tau 0.05 --paths 200   # τ of the first-order filter
 
 Writes OUT/comparison.json and OUT/comparison.md (the tables), and with --plot
-OUT/comparison_e.png (tracking-error bands of the three designs, first batch).
+OUT/comparison_e.png (tracking-error bands of the designs, first batch).
 """
 
 from __future__ import annotations
@@ -47,22 +53,32 @@ VARIANTS = {
     "levant": "second-order Levant filter + compensation (paper)",
     "first-order": "first-order filter, no compensation (r = 0)",
     "implicit": "implicit Levant filter + compensation",
+    "first-order-comp": "first-order filter + compensation",
+    "levant-no-comp": "second-order Levant filter, no compensation (r = 0)",
 }
 COLUMNS = ("int_e2_late", "int_u2", "max_abs_e", "violated", "failed")
 
 
+def _without_compensation(sc: cfc_torch.Scenario) -> cfc_torch.Scenario:
+    """r_i ≡ 0: compensation off and r(0) = 0 (the option requires it)."""
+    return dataclasses.replace(sc, options=dataclasses.replace(sc.options, compensation=False),
+                               initial=dataclasses.replace(sc.initial, r=torch.zeros(sc.n, dtype=torch.float64)))
+
+
+#: variant -> (command filter, compensation)
+SPECS = {"levant": ("levant", True), "first-order": ("first-order", False), "implicit": ("implicit", True),
+         "first-order-comp": ("first-order", True), "levant-no-comp": ("levant", False)}
+
+
 def variant_scenario(base: cfc_torch.Scenario, name: str, tau: float) -> cfc_torch.Scenario:
-    """The base scenario with the command filter and compensation of one variant."""
-    if name == "levant":
-        return dataclasses.replace(base, command_filter=cfc_torch.LevantFilter())
-    if name == "implicit":
-        return dataclasses.replace(base, command_filter=cfc_torch.ImplicitLevantFilter())
-    if name == "first-order":
-        return dataclasses.replace(
-            base, command_filter=cfc_torch.FirstOrderFilter(tau=tau),
-            options=dataclasses.replace(base.options, compensation=False),
-            initial=dataclasses.replace(base.initial, r=torch.zeros(base.n, dtype=torch.float64)))
-    raise ValueError(f"variant {name!r}; choose from {', '.join(VARIANTS)}")
+    """The base scenario with the command filter and compensation of one variant (see VARIANTS)."""
+    if name not in SPECS:
+        raise ValueError(f"variant {name!r}; choose from {', '.join(VARIANTS)}")
+    kind, compensation = SPECS[name]
+    filters = {"levant": cfc_torch.LevantFilter, "implicit": cfc_torch.ImplicitLevantFilter,
+               "first-order": lambda: cfc_torch.FirstOrderFilter(tau=tau)}
+    sc = dataclasses.replace(base, command_filter=filters[kind]())
+    return sc if compensation else _without_compensation(sc)
 
 
 def run(scenarios: dict[str, cfc_torch.Scenario], designs: list[cfc_torch.Gains], *, paths: int, batch: int,
@@ -162,7 +178,7 @@ def markdown(rows: list[dict], meta: dict) -> str:
     out = []
     for design in dict.fromkeys(r["design"] for r in rows):
         out += [(f"**{design} gains** ({meta['paths']} paths of {meta['t_final']:g} s, the same noise in every row; "
-                "95 % intervals over paths)"), "",
+                 f"first-order τ = {meta['tau']:g} s; 95 % intervals over paths)"), "",
                 ("| design | rms_e_late | Δ rms_e_late vs paper's design | max \\|e\\| | mean peak \\|e\\| "
                 "| violating paths | 95 % upper bound | rms u |"),
                 "|---|---|---|---:|---|---:|---:|---|"]
@@ -184,6 +200,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--gains", type=Path, default=TUNED, help="the second design (a gains JSON file)")
     p.add_argument("--label", default="tuned", help="its label in the tables (default 'tuned')")
     p.add_argument("--tau", type=float, default=0.02, help="time constant of the first-order filter (default 0.02 s)")
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help=f"comma-separated subset of {', '.join(VARIANTS)} (default all; levant is always run)")
     p.add_argument("--paths", type=int, default=1000, help="paths per design (default 1000)")
     p.add_argument("--batch", type=int, default=500, help="paths per simulate call (default 500)")
     p.add_argument("--horizon", type=float, default=None, help="seconds (default: the scenario's, 30)")
@@ -205,6 +223,11 @@ def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], lis
         raise ValueError(f"--batch {args.batch}; give at least 1")
     if not args.tau > 0:
         raise ValueError(f"--tau {args.tau}; the first-order filter needs a time constant > 0 s")
+    names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = [v for v in names if v not in VARIANTS]
+    if bad:
+        raise ValueError(f"--variants {args.variants}: unknown {bad}; choose from {', '.join(VARIANTS)}")
+    names = [v for v in VARIANTS if v == "levant" or v in names]  # the reference of the differences
     second, _ = _load_gains_file(args.gains)
     base = cfc_torch.presets.PRESETS[args.preset]()
     if args.horizon is not None:
@@ -212,7 +235,7 @@ def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], lis
     if base.paper_gains is None:
         raise ValueError(f"--preset {args.preset} has no paper gains")
     second.broadcast(base.n, dtype=torch.float64, device="cpu")
-    return {v: variant_scenario(base, v, args.tau) for v in VARIANTS}, [base.paper_gains, second]
+    return {v: variant_scenario(base, v, args.tau) for v in names}, [base.paper_gains, second]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -233,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"scenario": sc.name, "paths": args.paths, "t_final": sc.t_final, "dt": sc.dt, "tau": args.tau,
             "seeds": seeds, "gains_file": str(args.gains),
             "designs": dict(zip(labels, [g.to_dict() for g in designs], strict=True)),
-            "variants": VARIANTS, "confidence": 0.95,
+            "variants": {v: VARIANTS[v] for v in scenarios}, "confidence": 0.95,
             "command": " ".join(["python", "examples/filter_comparison.py",
                                  *(argv if argv is not None else sys.argv[1:])])}
     md = markdown(rows, meta)
@@ -247,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         from tuning.plots import plot_comparison_errors
 
         t = traces["levant"][0]
-        errors = {f"{name} gains": {VARIANTS[v]: traces[v][1][:, d] for v in VARIANTS}
+        errors = {f"{name} gains": {VARIANTS[v]: traces[v][1][:, d] for v in scenarios}
                   for d, name in enumerate(labels)}
         m = traces["levant"][1].shape[-1]
         plot_comparison_errors(t, errors, args.out / "comparison_e.png",

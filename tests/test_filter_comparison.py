@@ -31,7 +31,7 @@ def _zero_r(sc: ct.Scenario, **options) -> ct.Scenario:
 
 def test_without_compensation_r_stays_zero_and_the_control_changes(ex1):
     on, off = _zero_r(ex1), _zero_r(ex1, compensation=False)
-    kw = dict(t_final=0.3, n_paths=3, seed=11, record_every=1)
+    kw = {"t_final": 0.3, "n_paths": 3, "seed": 11, "record_every": 1}
     res_on, res_off = (ct.simulate(sc, ex1.paper_gains, **kw) for sc in (on, off))
     assert bool((res_off.r == 0).all())
     assert float(res_on.r.abs().max()) > 1e-3  # with compensation r leaves 0 at once (ṙ = w - α + ... != 0)
@@ -56,23 +56,31 @@ def test_variants(ex1):
     assert isinstance(mod.variant_scenario(ex1, "implicit", 0.03).command_filter, ct.ImplicitLevantFilter)
     lev = mod.variant_scenario(ex1, "levant", 0.03)
     assert lev.options.compensation is True and lev.initial.r.tolist() == [0.1] * 3
+    foc = mod.variant_scenario(ex1, "first-order-comp", 0.03)
+    assert isinstance(foc.command_filter, ct.FirstOrderFilter) and foc.options.compensation is True
+    lnc = mod.variant_scenario(ex1, "levant-no-comp", 0.03)
+    assert isinstance(lnc.command_filter, ct.LevantFilter) and lnc.options.compensation is False
+    assert lnc.initial.r.tolist() == [0.0] * 3
 
 
 def test_example_tables_match_direct_simulation(tmp_path, capsys, ex1):
     pytest.importorskip("matplotlib")
     mod = _load()
     out = tmp_path / "cmp"
-    rc = mod.main(["--paths", "6", "--batch", "3", "--horizon", "0.3", "--no-compile", "--plot", "--out", str(out)])
+    rc = mod.main(["--paths", "6", "--batch", "3", "--horizon", "0.2", "--variants", "first-order,implicit",
+                   "--no-compile", "--plot", "--out", str(out)])
     assert rc == 0
     data = json.loads((out / "comparison.json").read_text())
     md = (out / "comparison.md").read_text()
     assert md in capsys.readouterr().out
     rows = {(r["design"], r["variant"]): r for r in data["rows"]}
-    assert set(rows) == {(d, v) for d in ("paper", "tuned") for v in mod.VARIANTS}
+    variants = ["levant", "first-order", "implicit"]  # levant runs always, as the reference
+    assert list(data["variants"]) == variants
+    assert set(rows) == {(d, v) for d in ("paper", "tuned") for v in variants}
     assert data["seeds"] == [seed_for(0, "verify", mod.SEED_INDEX + j) for j in range(2)]
     # The paper-gains rows recomputed from two plain simulate calls on the same seeds.
-    for variant in mod.VARIANTS:
-        sc = mod.variant_scenario(dataclasses.replace(ex1, t_final=0.3), variant, 0.02)
+    for variant in variants:
+        sc = mod.variant_scenario(dataclasses.replace(ex1, t_final=0.2), variant, 0.02)
         parts = [ct.simulate(sc, ex1.paper_gains, n_paths=3, seed=s, record_every=None) for s in data["seeds"]]
         late = torch.cat([p.int_e2_late for p in parts])
         ok = ~torch.cat([p.failed for p in parts])
@@ -100,6 +108,7 @@ def test_example_tables_match_direct_simulation(tmp_path, capsys, ex1):
     (["--tau", "0"], "--tau 0"),
     (["--gains", "missing.json"], "missing.json does not exist"),
     (["--paths", "1"], "--paths 1"),
+    (["--variants", "levant,second-order"], "unknown ['second-order']"),
 ])
 def test_example_bad_input(tmp_path, capsys, monkeypatch, args, fragment):
     mod = _load()

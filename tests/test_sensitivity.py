@@ -134,7 +134,7 @@ def test_module_entry_point_exits_2_with_a_message(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "tuning.sensitivity", str(tmp_path / "none.json"), "--preset",
                            "paper-example-1", "--json", str(tmp_path / "x.json")], capture_output=True, text=True,
-                          env=env, cwd=tmp_path, timeout=120)
+                          env=env, cwd=tmp_path, timeout=120, check=False)
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "none.json" in proc.stderr
     assert not (tmp_path / "x.json").exists()
 
