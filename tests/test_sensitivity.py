@@ -74,7 +74,7 @@ def _run_cli(tmp_path, *extra):
     return rc, out
 
 
-def test_cli_table_and_json_agree_and_c1_matches_the_central_difference(tmp_path, capsys):
+def test_cli_table_matches_its_json_and_the_plot_is_written(tmp_path, capsys):
     rc, out = _run_cli(tmp_path, "--plot", str(tmp_path / "sens.png"))
     assert rc == 0
     text = capsys.readouterr().out
@@ -149,3 +149,14 @@ def test_c1_sensitivity_over_30_s_matches_the_central_difference(tmp_path):
     c1 = rep["sensitivity"]["c_1"]
     assert c1["rms_e_late"] == pytest.approx(c1["rms_e_late_fd"], rel=0.05)
     assert c1["rms_e_late_agree"] is True
+
+
+def test_agreement_flag_needs_overlap_and_a_resolvable_difference():
+    res = S._resolution(torch.tensor(0.1), 0.05)  # 2e-12
+    assert S._agree((1.0, [0.9, 1.1]), (1.05, [1.0, 1.2]), res) is True
+    assert S._agree((1.0, [0.9, 1.1]), (1.3, [1.2, 1.4]), res) is False
+    # an effect below round-off: the central difference reads exactly 0, autodiff 1e-17
+    assert S._agree((1e-17, [0.9e-17, 1.1e-17]), (0.0, [0.0, 0.0]), res) is None
+    # but autodiff above the resolution against a zero difference is a disagreement
+    assert S._agree((1e-6, [0.9e-6, 1.1e-6]), (0.0, [0.0, 0.0]), res) is False
+    assert S._agree((None, [None, None]), (0.0, [0.0, 0.0]), res) is None

@@ -275,13 +275,15 @@ def plot_sensitivity(report: Mapping[str, Any], path: str | os.PathLike) -> None
         ax.barh(range(len(labels)), est, xerr=err, color=colour, capsize=2)
         ax.axvline(0.0, color="k", lw=0.6)
         ax.set_title(f"d {name} / d log p", fontsize=9)
-        # Sensitivities span many decades (a_i, γ_i barely matter): a symmetric log axis.
-        big = max((abs(e) for e in est if math.isfinite(e)), default=1.0) or 1.0
-        ax.set_xscale("symlog", linthresh=1e-4 * big)
+        # A linear axis, each bar labelled with its value: the many near-zero rows (a_i, γ_i, σ_i)
+        # read as what they are, and their size is in the label.
+        for y, e in enumerate(est):
+            ax.annotate(f"{e:.2g}", (0.0, y), xytext=(3 if not e < 0 else -3, 0), textcoords="offset points",
+                        ha="left" if not e < 0 else "right", va="center", fontsize=7)
     axes[0, 0].set_yticks(range(len(labels)), [k + (" *" if rows[k]["estimate_from"] == "central difference" else "")
                                               for k in labels])
     axes[0, 0].invert_yaxis()
-    fig.suptitle(f"{report.get('scenario', '')}: {report.get('paths')} paths of {report.get('t_final')} s "
+    fig.suptitle(f"{report.get('scenario', '')}: {report.get('paths')} paths of {report.get('t_final'):g} s "
                  "(* central difference; others autodiff; bars: 95 % intervals)", fontsize=9)
     _save(fig, path)
     plt.close(fig)

@@ -381,7 +381,7 @@ def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings 
             row[name], row[f"{name}_ci"] = f if use_fd else a
             row[f"{name}_autodiff"], row[f"{name}_autodiff_ci"] = a
             row[f"{name}_fd"], row[f"{name}_fd_ci"] = f
-            row[f"{name}_agree"] = _overlap(a[1], f[1])
+            row[f"{name}_agree"] = _agree(a, f, _resolution(mv[q], s.fd_step))
         table[p.label] = row
     failed = int(grad_groups[:, 4].sum() - grad_groups[:, 2].sum())
     return {
@@ -406,18 +406,33 @@ def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings 
             "sensitivity": "d metric / d log(parameter); zeta and zeta_m by central difference (autodiff ignores "
                            "the filter's sign() switching), the others by autodiff; intervals: leave-one-group-out "
                            "jackknife, Student t on groups - 1 degrees of freedom",
-            "agree": "the 95 % intervals of the autodiff and central-difference estimates overlap",
+            "agree": "the 95 % intervals of the autodiff and central-difference estimates overlap (null where "
+                     "both lie below the central difference's resolution, 1e-12 |metric| / fd_step)",
         },
         "metrics": {name: {"value": num(mv[q]), "ci": [num(m_lo[q]), num(m_hi[q])]} for q, name in enumerate(METRICS)},
         "sensitivity": table,
     }
 
 
-def _overlap(a: list[float | None], b: list[float | None]) -> bool | None:
-    """Whether two intervals overlap (None when either is undefined)."""
-    if None in a or None in b:
+#: Relative round-off of a metric in float64 after a 30,000-step rollout, generously: a central
+#: difference below RESOLUTION·|metric|/h cannot be told from zero.
+RESOLUTION = 1e-12
+
+
+def _resolution(metric: torch.Tensor, h: float) -> float:
+    v = abs(float(metric))
+    return RESOLUTION * v / h if math.isfinite(v) else math.inf
+
+
+def _agree(ad: tuple, fd: tuple, resolution: float) -> bool | None:
+    """Whether the two 95 % intervals overlap; None when undefined or when both estimates and the
+    central difference's interval lie below its resolution (e.g. γ_i, whose effect is below round-off)."""
+    (a, a_ci), (f, f_ci) = ad, fd
+    if None in (a, f, *a_ci, *f_ci):
         return None
-    return a[0] <= b[1] and b[0] <= a[1]
+    if max(abs(a), abs(f), *(abs(v) for v in f_ci)) < resolution:
+        return None
+    return a_ci[0] <= f_ci[1] and f_ci[0] <= a_ci[1]
 
 
 def format_table(report: dict[str, Any]) -> str:
