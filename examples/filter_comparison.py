@@ -26,7 +26,8 @@ sqrt for the rms values; the difference by the delta method on paired paths).
     python examples/filter_comparison.py --variants first-order --tau 0.05 --paths 200   # τ of the first-order filter
 
 Writes OUT/comparison.json and OUT/comparison.md (the tables), and with --plot
-OUT/comparison_e.png (tracking-error bands of the designs, first batch).
+OUT/comparison_e.png (tracking-error bands of the designs over the first batch; a path that
+crosses its barrier is drawn until it fails).
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ VARIANTS = {
     "first-order-comp": "first-order filter + compensation",
     "levant-no-comp": "second-order Levant filter, no compensation (r = 0)",
 }
-COLUMNS = ("int_e2_late", "int_u2", "max_abs_e", "violated", "failed")
+COLUMNS = ("int_e2_late", "int_u2", "max_abs_e", "violated", "failed", "t_failed", "t_violated", "peak_x", "peak_xi")
 
 
 def _without_compensation(sc: cfc_torch.Scenario) -> cfc_torch.Scenario:
@@ -86,7 +87,7 @@ def run(scenarios: dict[str, cfc_torch.Scenario], designs: list[cfc_torch.Gains]
     """Per-path summaries of every (variant, design) on the same noise.
 
     Returns:
-        {variant: {column: tensor (D, paths)}} for COLUMNS, the recorded first batch
+        {variant: {column: tensor (D, paths[, n])}} for COLUMNS, the recorded first batch
         {variant: (t, e (T', D, M))} when record_every is given, and the noise seeds.
     """
     pop = cfc_torch.Gains.stack(designs)
@@ -103,7 +104,9 @@ def run(scenarios: dict[str, cfc_torch.Scenario], designs: list[cfc_torch.Gains]
             for c in COLUMNS:
                 parts[v][c].append(getattr(res, c))
             if rec:
-                traces[v] = (res.t.numpy(), (res.x[..., 0] - res.w[..., 0]).to(torch.float32).numpy())
+                e = res.x[..., 0] - res.w[..., 0]  # (T', D, M)
+                gone = res.t[:, None, None] > res.t_failed[None]  # a failed path is frozen: not drawn after
+                traces[v] = (res.t.numpy(), torch.where(gone, torch.nan, e).to(torch.float32).numpy())
             if progress is not None:
                 progress(v, j + 1, n_batches)
     T, Tl = res.steps * res.dt, res.late_duration
@@ -142,6 +145,12 @@ def _paired_rms_diff(a: torch.Tensor, b: torch.Tensor, confidence: float = 0.95)
     return diff, diff - half, diff + half
 
 
+def _median(t: torch.Tensor) -> float | None:
+    """Median of the finite entries (times of events that happened), None if none did."""
+    t = t[torch.isfinite(t)]
+    return float(t.median()) if t.numel() else None
+
+
 def table_rows(data: dict, labels: list[str]) -> list[dict]:
     """One row per (design, variant): the metrics with intervals (paths that did not fail enter the rms)."""
     rows = []
@@ -161,6 +170,11 @@ def table_rows(data: dict, labels: list[str]) -> list[dict]:
                 "violation_upper": cfc_torch.clopper_pearson_upper(k, n, 0.95),
                 "failed": int((~ok).sum()),
                 "rms_u": _rms_ci(cols["u2_rate"][d][ok]),
+                # where and when: paths with |x_i| >= kc_i, and with |ξ_i| >= kb_i, per channel i
+                "state_violations": (cols["peak_x"][d] >= 1.0).sum(0).tolist(),
+                "barrier_crossings": (cols["peak_xi"][d] >= 1.0).sum(0).tolist(),
+                "first_violation_s_median": _median(cols["t_violated"][d]),
+                "failure_s_median": _median(cols["t_failed"][d]),
             }
             rows.append({key: (list(val) if isinstance(val, tuple) else val) for key, val in row.items()})
     return rows
@@ -173,6 +187,10 @@ def _ci(v: list[float], fmt: str = ".4g") -> str:
     return f"{m:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]" if math.isfinite(lo) else f"{m:{fmt}}"
 
 
+def _seconds(v: float | None) -> str:
+    return "—" if v is None else f"{v:.3g} s"
+
+
 def markdown(rows: list[dict], meta: dict) -> str:
     """The tables (one per design) as markdown."""
     out = []
@@ -180,8 +198,9 @@ def markdown(rows: list[dict], meta: dict) -> str:
         out += [(f"**{design} gains** ({meta['paths']} paths of {meta['t_final']:g} s, the same noise in every row; "
                  f"first-order τ = {meta['tau']:g} s; 95 % intervals over paths)"), "",
                 ("| design | rms_e_late | Δ rms_e_late vs paper's design | max \\|e\\| | mean peak \\|e\\| "
-                "| violating paths | 95 % upper bound | rms u |"),
-                "|---|---|---|---:|---|---:|---:|---|"]
+                 "| violating paths | 95 % upper bound | rms u | paths with \\|x_i\\| ≥ kc_i | paths with \\|ξ_i\\| ≥ kb_i "
+                 "| median first violation |"),
+                "|---|---|---|---:|---|---:|---:|---|---|---|---:|"]
         for r in rows:
             if r["design"] != design:
                 continue
@@ -189,7 +208,9 @@ def markdown(rows: list[dict], meta: dict) -> str:
             fail = f" ({r['failed']} failed)" if r["failed"] else ""
             out.append(f"| {r['description']} | {_ci(r['rms_e_late'])} | {diff} | {r['max_abs_e']:.3g} "
                        f"| {_ci(r['mean_peak_abs_e'], '.3g')} | {r['violations']} / {r['paths']}{fail} "
-                       f"| {r['violation_upper']:.3g} | {_ci(r['rms_u'], '.3g')} |")
+                       f"| {r['violation_upper']:.3g} | {_ci(r['rms_u'], '.3g')} "
+                       f"| {' / '.join(map(str, r['state_violations']))} | {' / '.join(map(str, r['barrier_crossings']))} "
+                       f"| {_seconds(r['first_violation_s_median'])} |")
         out.append("")
     return "\n".join(out)
 
@@ -270,11 +291,12 @@ def main(argv: list[str] | None = None) -> int:
         from tuning.plots import plot_comparison_errors
 
         t = traces["levant"][0]
-        errors = {f"{name} gains": {VARIANTS[v]: traces[v][1][:, d] for v in scenarios}
+        errors = {f"{name} gains": {v: traces[v][1][:, d] for v in scenarios}
                   for d, name in enumerate(labels)}
         m = traces["levant"][1].shape[-1]
         plot_comparison_errors(t, errors, args.out / "comparison_e.png",
-                               title=f"{sc.name}: tracking error, {m} paths of {sc.t_final:g} s, same noise")
+                               title=f"{sc.name}: tracking error, {m} paths of {sc.t_final:g} s, same noise "
+                                     "(failed paths drawn until they fail)")
         written.append(args.out / "comparison_e.png")
     print("wrote " + ", ".join(map(str, written)))
     return 0

@@ -72,7 +72,8 @@ def record(scenario: cfc_torch.Scenario, designs: list[cfc_torch.Gains], *, path
     """Trajectories of every design on the same noise, batch by batch.
 
     Returns:
-        t (T',), the arrays of `tuning.plots.plot_paper_figures` (float32; D designs, M = paths),
+        t (T',), the arrays of `tuning.plots.plot_paper_figures` (float32; D designs, M = paths;
+        NaN after a path's failure, where its state is frozen),
         the metrics of each design (Result.metrics over all paths) and the noise seeds.
     """
     pop = cfc_torch.Gains.stack(designs)
@@ -86,8 +87,11 @@ def record(scenario: cfc_torch.Scenario, designs: list[cfc_torch.Gains], *, path
             res = cfc_torch.simulate(scenario, pop, n_paths=m, seed=seeds[-1], record_every=record_every,
                                      compile=compile)
         t = res.t.numpy()
+        gone = res.t[:, None, None] > res.t_failed[None]  # (T', D, M): a failed path is frozen, not drawn after
         for k in ("x", "theta", "r", "u", "v"):
-            parts[k].append(getattr(res, k).to(torch.float32).numpy())
+            val = getattr(res, k)
+            mask = gone if val.dim() == 3 else gone[..., None]
+            parts[k].append(torch.where(mask, torch.nan, val).to(torch.float32).numpy())
         parts["xd"].append(res.w[..., 0].to(torch.float32).numpy())
         for k, acc in summaries.items():
             acc.append(getattr(res, k))

@@ -91,6 +91,8 @@ def test_example_tables_match_direct_simulation(tmp_path, capsys, ex1):
         assert row["violations"] == viol and row["paths"] == 6
         assert row["violation_upper"] == pytest.approx(ct.clopper_pearson_upper(viol, 6))
         assert row["max_abs_e"] == pytest.approx(float(torch.cat([p.max_abs_e for p in parts]).max()))
+        assert row["state_violations"] == (torch.cat([p.peak_x for p in parts]) >= 1).sum(0).tolist()
+        assert row["barrier_crossings"] == (torch.cat([p.peak_xi for p in parts]) >= 1).sum(0).tolist()
         lo, hi = row["rms_e_late"][1:]
         assert lo < row["rms_e_late"][0] < hi
     # The markdown shows the JSON's numbers.
@@ -98,6 +100,7 @@ def test_example_tables_match_direct_simulation(tmp_path, capsys, ex1):
         line = next(ln for ln in md.splitlines() if ln.startswith(f"| {r['description']} |")
                     and f"{r['rms_e_late'][0]:.4g}" in ln)
         assert f"{r['violations']} / {r['paths']}" in line and f"{r['violation_upper']:.3g}" in line
+        assert f"| {' / '.join(map(str, r['state_violations']))} |" in line
     ref = rows[("paper", "levant")]["rms_e_late_diff_vs_levant"]
     assert ref == [0.0, 0.0, 0.0]  # the paper's design against itself, path by path
     png = (out / "comparison_e.png").read_bytes()
@@ -116,3 +119,18 @@ def test_example_bad_input(tmp_path, capsys, monkeypatch, args, fragment):
     assert mod.main([*args, "--no-compile", "--out", str(tmp_path / "o")]) == 2
     assert fragment in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_error_bands_skip_failed_paths(tmp_path):
+    pytest.importorskip("matplotlib")
+    import numpy as np
+
+    from tuning.plots import plot_comparison_errors
+
+    t = np.linspace(0.0, 1.0, 50)
+    e = np.tile(np.sin(t)[:, None], (1, 4))
+    gone = e.copy()
+    gone[25:] = np.nan  # every path failed half-way: the band stops there, without a warning
+    gone[:25, 1] = 5.0
+    plot_comparison_errors(t, {"panel": {"ok": e, "failed": gone}}, tmp_path / "e.png", sample=1)
+    assert (tmp_path / "e.png").stat().st_size > 10_000

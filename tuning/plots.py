@@ -116,18 +116,25 @@ def _pyplot():
     return plt
 
 
-def _band(ax, t, paths, colour: str, label: str, sample: int = 0) -> None:
+def _band(ax, t, paths, colour: str, label: str, sample: int | None = 0) -> None:
     """Median and 5-95 % band over paths of one signal, and one sample path.
 
     Args:
-        t: (T',) times.  paths: (T', M) values.  sample: index of the sample path.
+        t: (T',) times.  paths: (T', M) values; NaN where a path is gone (after its failure),
+            so the band is over the paths still running.  sample: index of the sample path, or
+            None for none.
     """
+    import warnings
+
     import numpy as np
 
-    lo, med, hi = np.quantile(paths, [0.05, 0.5, 0.95], axis=1)
+    with warnings.catch_warnings():  # rows where every path has failed stay NaN: no band there
+        warnings.simplefilter("ignore", RuntimeWarning)
+        lo, med, hi = np.nanquantile(paths, [0.05, 0.5, 0.95], axis=1)
     ax.fill_between(t, lo, hi, color=colour, alpha=0.25, lw=0)
     ax.plot(t, med, color=colour, lw=1.4, label=f"{label}: median, 5-95 %")
-    ax.plot(t, paths[:, sample], color=colour, lw=0.6, alpha=0.9, ls=":", label=f"{label}: sample path")
+    if sample is not None:
+        ax.plot(t, paths[:, sample], color=colour, lw=0.6, alpha=0.9, ls=":", label=f"{label}: sample path")
 
 
 def _bounds(ax, t, k, label: str) -> None:
@@ -157,7 +164,8 @@ def plot_paper_figures(
     Args:
         t: (T',) times.
         traj: numpy arrays, shape (T', D, M) for "xd", "u", "v" and (T', D, M, n) for "x",
-            "theta", "r" (D = len(designs), M paths, the same noise for every design).
+            "theta", "r" (D = len(designs), M paths, the same noise for every design); NaN
+            where a path is gone (after its failure), so each band is over the running paths.
         designs: the D labels, e.g. ["paper", "tuned"].
         kc: (T', n) constraints kc_i(t).
         folder: where the PNGs go (created).
@@ -232,12 +240,14 @@ def plot_paper_figures(
 
 
 def plot_comparison_errors(t, errors: Mapping[str, Any], path: str | os.PathLike, *, title: str = "",
-                           sample: int = 0) -> None:
+                           sample: int | None = None) -> None:
     """Tracking error bands of several designs on the same noise, one panel per group.
 
     Args:
         t: (T',) times.
-        errors: {panel title: {variant label: (T', M) array of e = x_1 - x_d}}.
+        errors: {panel title: {variant label: (T', M) array of e = x_1 - x_d, NaN after a
+            path's failure}}.
+        sample: index of a sample path to draw too (default none).
     """
     plt = _pyplot()
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
