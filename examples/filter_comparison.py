@@ -110,7 +110,7 @@ def run(scenarios: dict[str, cfc_torch.Scenario], designs: list[cfc_torch.Gains]
             if progress is not None:
                 progress(v, j + 1, n_batches)
     T, Tl = res.steps * res.dt, res.late_duration
-    out = {v: {c: torch.cat(p[c], dim=-1) for c in COLUMNS} for v, p in parts.items()}
+    out = {v: {c: torch.cat(p[c], dim=1) for c in COLUMNS} for v, p in parts.items()}  # paths: dim 1
     for cols in out.values():
         cols["e2_late_rate"] = cols.pop("int_e2_late") / Tl  # per-path mean square over [T/2, T]
         cols["u2_rate"] = cols.pop("int_u2") / T
@@ -173,6 +173,8 @@ def table_rows(data: dict, labels: list[str]) -> list[dict]:
                 # where and when: paths with |x_i| >= kc_i, and with |ξ_i| >= kb_i, per channel i
                 "state_violations": (cols["peak_x"][d] >= 1.0).sum(0).tolist(),
                 "barrier_crossings": (cols["peak_xi"][d] >= 1.0).sum(0).tolist(),
+                # the median path's peak of |x_i| / kc_i over the run, per channel
+                "peak_x_median": cols["peak_x"][d].median(0).values.tolist(),
                 "first_violation_s_median": _median(cols["t_violated"][d]),
                 "failure_s_median": _median(cols["t_failed"][d]),
             }

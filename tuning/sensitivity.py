@@ -342,76 +342,81 @@ def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings 
         raise SensitivityError("gains have a population dimension; give one candidate (Gains.select(i))")
     gains.broadcast(scenario.n, dtype=torch.float64, device="cpu")  # channel count (GainsError) before any run
     params = parameters(gains, scenario.n)
-    base = _log_base(gains, scenario.n)
-    sizes = s.group_sizes()
-    seeds = [seed_for(s.seed, "verify", g) for g in range(len(sizes))]
+    seeds = [seed_for(s.seed, "verify", g) for g in range(s.n_groups)]
+    t0 = time.perf_counter()
+    grad_groups, fd_groups, res = _run_groups(scenario, gains, params, seeds, s, progress)
+    T, Tl = res.steps * res.dt, res.late_duration
     k = len(params)
+    ad = [t.reshape(k, 3) for t in jackknife(grad_groups, _gradient_estimator(k, T, Tl), s.confidence)]
+    fd = [t.reshape(k, 3) for t in jackknife(fd_groups, _fd_estimator(k, s.fd_step, T, Tl), s.confidence)]
+    mets = jackknife(grad_groups[:, :5], lambda v: _metrics_of(v, T, Tl), s.confidence)
+    return {
+        "scenario": scenario.name, "gains": gains.to_dict(), "paths": s.paths, "groups": len(seeds),
+        "group_sizes": s.group_sizes(), "seeds": seeds, "t_final": T, "dt": res.dt, "fd_step": s.fd_step,
+        "risk_tau": s.risk_tau, "confidence": s.confidence,
+        "failed_paths": int(grad_groups[:, 4].sum() - grad_groups[:, 2].sum()),
+        "engine": res.engine, "wall_s": time.perf_counter() - t0, "definitions": DEFINITIONS,
+        "metrics": {name: {"value": _num(mets[0][q]), "ci": [_num(mets[1][q]), _num(mets[2][q])]}
+                    for q, name in enumerate(METRICS)},
+        "sensitivity": _table(params, ad, fd, mets[0], s.fd_step),
+    }
+
+
+DEFINITIONS = {
+    "rms_e_late": "sqrt(mean over paths that did not fail of the integral of e^2 over [T/2, T], / (T/2))",
+    "rms_u": "sqrt(mean over paths that did not fail of the integral of u^2 over [0, T], / T)",
+    "risk": "mean over paths of tau*softplus((W - 1)/tau), W = max_i max(peak |x_i|/kc_i, peak |xi_i|/kb_i)",
+    "sensitivity": "d metric / d log(parameter); zeta and zeta_m by central difference (autodiff ignores "
+                   "the filter's sign() switching), the others by autodiff; intervals: leave-one-group-out "
+                   "jackknife, Student t on groups - 1 degrees of freedom",
+    "agree": "the 95 % intervals of the autodiff and central-difference estimates overlap (null where "
+             "both lie below the central difference's resolution, 1e-12 |metric| / fd_step)",
+}
+
+
+def _run_groups(scenario: Scenario, gains: Gains, params: Sequence[Parameter], seeds: list[int],
+                s: SensitivitySettings, progress: Callable[[int, int], None] | None):
+    """Per group: [sums (5), d sums (k*3)] by autodiff and the 2k shifted candidates' sums.
+
+    Returns (G, 5 + 3k) and (G, 10k) tensors and the last Result (for the horizon and engine).
+    """
+    base = _log_base(gains, scenario.n)
     grad_rows, fd_rows = [], []
-    engine, t0 = "", time.perf_counter()
-    total = 2 * len(sizes)
+    total = 2 * len(seeds)
     if progress is not None:
         progress(0, total)
-    T = Tl = None
-    for g, (m, seed) in enumerate(zip(sizes, seeds, strict=True)):
+    for g, (m, seed) in enumerate(zip(s.group_sizes(), seeds, strict=True)):
         sums, d, res = _autodiff_group(scenario, base, params, m, seed, s)
-        T, Tl, engine = res.steps * res.dt, res.late_duration, res.engine
         grad_rows.append(torch.cat([sums, d.reshape(-1)]))
         if progress is not None:
             progress(2 * g + 1, total)
         fd_rows.append(_fd_group(scenario, base, params, m, seed, s).reshape(-1))
         if progress is not None:
             progress(2 * g + 2, total)
-    grad_groups, fd_groups = torch.stack(grad_rows), torch.stack(fd_rows)
-    ad, ad_lo, ad_hi = (t.reshape(k, 3) for t in jackknife(grad_groups, _gradient_estimator(k, T, Tl), s.confidence))
-    fd, fd_lo, fd_hi = (t.reshape(k, 3) for t in jackknife(fd_groups, _fd_estimator(k, s.fd_step, T, Tl),
-                                                           s.confidence))
-    mv, m_lo, m_hi = jackknife(grad_groups[:, :5], lambda v: _metrics_of(v, T, Tl), s.confidence)
+    return torch.stack(grad_rows), torch.stack(fd_rows), res
 
-    def num(x: torch.Tensor) -> float | None:
-        v = float(x)
-        return v if math.isfinite(v) else None
 
+def _num(x: torch.Tensor) -> float | None:
+    v = float(x)
+    return v if math.isfinite(v) else None
+
+
+def _table(params: Sequence[Parameter], ad: list[torch.Tensor], fd: list[torch.Tensor], metrics: torch.Tensor,
+           h: float) -> dict[str, dict[str, Any]]:
+    """{label: row} from the (estimate, lo, hi) triples of both estimators, each (k, 3)."""
     table: dict[str, dict[str, Any]] = {}
     for j, p in enumerate(params):
         use_fd = p.field in SWITCHING
         row: dict[str, Any] = {"value": p.value, "estimate_from": "central difference" if use_fd else "autodiff"}
         for q, name in enumerate(METRICS):
-            a = (num(ad[j, q]), [num(ad_lo[j, q]), num(ad_hi[j, q])])
-            f = (num(fd[j, q]), [num(fd_lo[j, q]), num(fd_hi[j, q])])
+            a = (_num(ad[0][j, q]), [_num(ad[1][j, q]), _num(ad[2][j, q])])
+            f = (_num(fd[0][j, q]), [_num(fd[1][j, q]), _num(fd[2][j, q])])
             row[name], row[f"{name}_ci"] = f if use_fd else a
             row[f"{name}_autodiff"], row[f"{name}_autodiff_ci"] = a
             row[f"{name}_fd"], row[f"{name}_fd_ci"] = f
-            row[f"{name}_agree"] = _agree(a, f, _resolution(mv[q], s.fd_step))
+            row[f"{name}_agree"] = _agree(a, f, _resolution(metrics[q], h))
         table[p.label] = row
-    failed = int(grad_groups[:, 4].sum() - grad_groups[:, 2].sum())
-    return {
-        "scenario": scenario.name,
-        "gains": gains.to_dict(),
-        "paths": s.paths,
-        "groups": len(sizes),
-        "group_sizes": sizes,
-        "seeds": seeds,
-        "t_final": T,
-        "dt": s.dt or scenario.dt,
-        "fd_step": s.fd_step,
-        "risk_tau": s.risk_tau,
-        "confidence": s.confidence,
-        "failed_paths": failed,
-        "engine": engine,
-        "wall_s": time.perf_counter() - t0,
-        "definitions": {
-            "rms_e_late": "sqrt(mean over paths that did not fail of the integral of e^2 over [T/2, T], / (T/2))",
-            "rms_u": "sqrt(mean over paths that did not fail of the integral of u^2 over [0, T], / T)",
-            "risk": "mean over paths of tau*softplus((W - 1)/tau), W = max_i max(peak |x_i|/kc_i, peak |xi_i|/kb_i)",
-            "sensitivity": "d metric / d log(parameter); zeta and zeta_m by central difference (autodiff ignores "
-                           "the filter's sign() switching), the others by autodiff; intervals: leave-one-group-out "
-                           "jackknife, Student t on groups - 1 degrees of freedom",
-            "agree": "the 95 % intervals of the autodiff and central-difference estimates overlap (null where "
-                     "both lie below the central difference's resolution, 1e-12 |metric| / fd_step)",
-        },
-        "metrics": {name: {"value": num(mv[q]), "ci": [num(m_lo[q]), num(m_hi[q])]} for q, name in enumerate(METRICS)},
-        "sensitivity": table,
-    }
+    return table
 
 
 #: Relative round-off of a metric in float64 after a 30,000-step rollout, generously: a central
