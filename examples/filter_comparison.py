@@ -21,7 +21,7 @@ Clopper-Pearson upper bound, rms u, and the paired difference of rms_e_late agai
 design, with 95 % intervals over paths (t intervals on means of per-path integrals, through
 sqrt for the rms values; the difference by the delta method on paired paths).
 
-    python examples/filter_comparison.py --plot --out docs/figures   # 1,000 paths of 30 s (~15 min, one core)
+    python examples/filter_comparison.py --plot --out docs/figures   # 1,000 paths of 30 s (~12 min, one core)
     python examples/filter_comparison.py --paths 8 --horizon 1 --no-compile --out runs/cmp-tiny
     python examples/filter_comparison.py --variants first-order --tau 0.05 --paths 200   # τ of the first-order filter
 
