@@ -73,3 +73,22 @@ def test_bad_input(tmp_path, capsys, monkeypatch, args, fragment):
     monkeypatch.chdir(tmp_path)
     assert mod.main([*args, "--no-compile", "--out", str(tmp_path / "o")]) == 2
     assert fragment in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_docs_show_the_shipped_figures_and_tables():
+    import re
+
+    docs = ROOT / "docs"
+    page = (docs / "paper_comparison.md").read_text()
+    shown = re.findall(r"!\[[^\]]*\]\((figures/[^)]+\.png)\)", page)
+    assert set(NAMES) <= {Path(p).name for p in shown}
+    for rel in shown:
+        data = (docs / rel).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, rel
+    # the tables on the page are the ones the comparison wrote, and its numbers are the JSON's
+    assert (docs / "figures" / "comparison.md").read_text().strip() in page
+    meta = json.loads((docs / "figures" / "figures.json").read_text())
+    assert meta["paths"] == 1000 and meta["t_final"] == 30.0 and meta["figures"] == NAMES
+    m = meta["metrics"]
+    assert (f"paper gains violate on {m['paper']['violations']} of 1,000" in page
+            and f"(rms_e_late {m['paper']['rms_e_late']:.3f})" in page)

@@ -160,3 +160,16 @@ def test_agreement_flag_needs_overlap_and_a_resolvable_difference():
     # but autodiff above the resolution against a zero difference is a disagreement
     assert S._agree((1e-6, [0.9e-6, 1.1e-6]), (0.0, [0.0, 0.0]), res) is False
     assert S._agree((None, [None, None]), (0.0, [0.0, 0.0]), res) is None
+
+
+def test_docs_show_the_shipped_reports():
+    page = (ROOT / "docs" / "sensitivity.md").read_text()
+    for name in ("paper", "tuned"):
+        rep = json.loads((ROOT / "docs" / "figures" / f"sensitivity_{name}.json").read_text())
+        assert rep["t_final"] == 30.0 and rep["paths"] == 256 and rep["command"] in " ".join(
+            ln.strip().rstrip("\\").strip() for ln in page.splitlines())
+        assert S.format_table(rep).splitlines()[2] in page  # the c_1 row as printed
+        c1 = rep["sensitivity"]["c_1"]
+        # the target on the shipped run: autodiff within 15 % of the central difference
+        assert abs(c1["rms_e_late"] - c1["rms_e_late_fd"]) <= 0.15 * abs(c1["rms_e_late_fd"])
+        assert (ROOT / "docs" / "figures" / f"sensitivity_{name}.png").stat().st_size > 20_000
