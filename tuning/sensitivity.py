@@ -35,6 +35,7 @@ quantile on G - 1 degrees of freedom.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import shlex
 import sys
@@ -145,6 +146,7 @@ def _t_cdf(t: float, nu: int) -> float:
     return 0.5 + half if t > 0 else 0.5 - half
 
 
+@functools.lru_cache(maxsize=256)
 def student_t_quantile(p: float, nu: int) -> float:
     """q with P(T <= q) = p for Student's t with nu >= 1 degrees of freedom (bisection, ~1e-9)."""
     if not (0.0 < p < 1.0):
