@@ -44,12 +44,12 @@ def _worker(a: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     import cfc_torch
     from tuning import distributed
-    from tuning.cli import _allow_recompiles, _load_gains_file
+    from tuning.cli import _allow_recompiles, load_gains_file
     from tuning.verify import VerificationSettings, verify_population
 
     distributed.setup()
     scenario = cfc_torch.presets.paper_example_1()
-    gains, _ = _load_gains_file(Path(a.gains))
+    gains, _ = load_gains_file(Path(a.gains), scenario.n)
     vs = VerificationSettings(paths=a.paths, batch=a.batch, t_final=a.horizon, dt=scenario.dt, compile=a.compile,
                               seed=a.seed)
     _allow_recompiles(a.compile)

@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 
 import cfc_torch
-from tuning.cli import _load_gains_file
+from tuning.cli import load_gains_file
 from tuning.io import atomic_write_text, write_json
 from tuning.seeds import seed_for
 from tuning.sensitivity import student_t_quantile
@@ -251,8 +251,8 @@ def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], lis
     if bad:
         raise ValueError(f"--variants {args.variants}: unknown {bad}; choose from {', '.join(VARIANTS)}")
     names = [v for v in VARIANTS if v == "levant" or v in names]  # the reference of the differences
-    second, _ = _load_gains_file(args.gains)
     base = cfc_torch.presets.PRESETS[args.preset]()
+    second, _ = load_gains_file(args.gains, base.n)
     if args.horizon is not None:
         base = dataclasses.replace(base, t_final=args.horizon)
     if base.paper_gains is None:

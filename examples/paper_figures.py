@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 import cfc_torch
-from tuning.cli import _load_gains_file
+from tuning.cli import load_gains_file
 from tuning.io import write_json
 from tuning.plots import plot_paper_figures
 from tuning.seeds import seed_for
@@ -118,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     bad = _check(args)
     if bad is None:
         try:
-            second, _ = _load_gains_file(args.gains)
             sc = cfc_torch.presets.PRESETS[args.preset]()
+            second, _ = load_gains_file(args.gains, sc.n)
             if args.horizon is not None:
                 sc = dataclasses.replace(sc, t_final=args.horizon)
             if sc.paper_gains is None:

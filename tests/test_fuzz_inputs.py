@@ -27,7 +27,7 @@ else:  # Python 3.10: the same parser, as the tomli package (a dependency there)
     import tomli as tomllib
 
 from cfc_torch import Gains, GainsError
-from tuning.cli import _load_gains_file
+from tuning.cli import load_gains_file
 from tuning.config import ConfigError, load_config, parse_config
 
 with warnings.catch_warnings():
@@ -99,7 +99,7 @@ _GAINS_FILE = Path(tempfile.mkdtemp(prefix="cfc-fuzz-")) / "gains.json"
 def test_the_cli_gains_loader_accepts_or_names_the_file(doc, n):
     _GAINS_FILE.write_text(json.dumps(doc))
     try:
-        gains, _ = _load_gains_file(_GAINS_FILE, n)
+        gains, _ = load_gains_file(_GAINS_FILE, n)
     except ConfigError as exc:
         assert _message(exc).startswith(str(_GAINS_FILE))
         return

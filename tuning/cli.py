@@ -56,7 +56,7 @@ from .run import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_NOT_VERIFIED, EXIT_VERIF
 from .seeds import SeedError, role_range
 from .verify import VerificationSettings, check_feasible, verify_population
 
-__all__ = ["Progress", "tune_main", "verify_main"]
+__all__ = ["Progress", "load_gains_file", "tune_main", "verify_main"]
 
 
 # ---------------------------------------------------------------------------- progress
@@ -207,7 +207,7 @@ def _check_json_target(path: Path) -> None:
     _check_writable("--json", path, path.parent)
 
 
-def _load_gains_file(path: Path, n: int) -> tuple[Gains, dict[str, Any]]:
+def load_gains_file(path: Path, n: int) -> tuple[Gains, dict[str, Any]]:
     """One set of gains for n channels from a JSON file (a cfc-tune gains.json or {c, a, ...})."""
     try:
         text = path.read_text(encoding="utf-8")
@@ -396,7 +396,7 @@ def _check_minibatch_steps(scenario: cfc_torch.Scenario, settings: TunerSettings
 
 def _start_gains(args: argparse.Namespace, cfg: Config | None, scenario: cfc_torch.Scenario) -> Gains:
     if args.start not in START_MODES:
-        return _load_gains_file(Path(args.start), scenario.n)[0]
+        return load_gains_file(Path(args.start), scenario.n)[0]
     if cfg is not None and cfg.start is not None:
         try:
             cfg.start.broadcast(scenario.n, dtype=torch.float64, device="cpu")
@@ -616,7 +616,7 @@ def verify_main(argv: list[str] | None = None) -> int:
         distributed.mute_other_ranks()
         cfg = load_config(args.config) if args.config else None
         scenario, _ = _resolve_scenario(args, cfg)
-        gains, meta = _load_gains_file(args.gains, scenario.n)
+        gains, meta = load_gains_file(args.gains, scenario.n)
         cfgv = dict(cfg.verify) if cfg else {}
         seed = args.seed if args.seed is not None else cfgv.pop("seed", 0)
         cfgv.pop("seed", None)

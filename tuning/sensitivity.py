@@ -498,7 +498,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `cfc-sensitivity`. Returns 0, or 2 on bad input (before any simulation)."""
-    from .cli import Progress, _allow_recompiles, _fail, _interrupted, _load_gains_file, _resolve_scenario
+    from .cli import Progress, _allow_recompiles, _fail, _interrupted, load_gains_file, _resolve_scenario
     from .config import load_config
     from .io import write_json
     from .verify import check_feasible
@@ -513,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
         scenario, _ = _resolve_scenario(args, cfg)
         if not args.gains.is_file():
             raise SensitivityError(f"{args.gains}: no such gains file; give a gains JSON (e.g. a cfc-tune gains.json)")
-        gains, _ = _load_gains_file(args.gains)
+        gains, _ = load_gains_file(args.gains, scenario.n)
         settings = SensitivitySettings(paths=args.paths, groups=args.groups, t_final=scenario.t_final, dt=scenario.dt,
                                        fd_step=args.fd_step, risk_tau=args.risk_tau,
                                        seed=0 if args.seed is None else args.seed,
