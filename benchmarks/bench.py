@@ -62,7 +62,7 @@ def cfc_forward(M: int, steps: int, dtype, compile: bool, device="cpu", rng="cpu
         sync()
     t2 = time.perf_counter()
     return {"path_steps_per_s": M * steps / (t2 - t1), "seconds": t2 - t1, "warmup_s": t1 - t0,
-            "steps": steps, "engine": res.engine, "noise": "given" if given else f"seeded ({rng})"}
+            "steps": steps, "engine": str(res.engine), "noise": "given" if given else f"seeded ({rng})"}
 
 
 def numpy_forward(M: int, steps: int) -> dict:
@@ -124,7 +124,7 @@ def grad_case(M: int, T: float, dtype_name: str, engine: str, segment: int | Non
         C.simulate(sc, G, t_final=T, **{**kw, "checkpoint_every": None})
         t6 = time.perf_counter()
     return {
-        "paths": M, "horizon_s": T, "dtype": dtype_name, "engine": res.engine, "segment": segment,
+        "paths": M, "horizon_s": T, "dtype": dtype_name, "engine": str(res.engine), "segment": segment,
         "warmup_s": t1 - t0, "first_gradient_s": first, "forward_s": t3 - t2, "backward_s": t4 - t3, "gradient_s": t4 - t2,
         "plain_forward_s": t6 - t5, "backward_over_forward": (t4 - t3) / (t3 - t2),
         "gradient_over_plain_forward": (t4 - t2) / (t6 - t5),

@@ -21,7 +21,6 @@ Paper equation numbers are quoted as "eq. N"; errata as "SPEC E<k>".
 from __future__ import annotations
 
 import math
-from typing import Callable, Dict, Optional, Sequence
 
 import numpy as np
 

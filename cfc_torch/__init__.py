@@ -22,6 +22,9 @@ from .gains import Gains as Gains
 from .laws import ControllerOptions as ControllerOptions
 from .noise import make_noise as make_noise
 from .plant import Plant as Plant
+from .result import EngineInfo as EngineInfo
+from .result import EngineKind as EngineKind
+from .result import PathStatus as PathStatus
 from .result import Result as Result
 from .scenario import InitialState as InitialState
 from .scenario import Scenario as Scenario
@@ -35,4 +38,4 @@ from .stats import clopper_pearson_upper as clopper_pearson_upper
 from .stats import paths_needed as paths_needed
 from .stats import tail_exceedance as tail_exceedance
 
-__version__ = "0.1.0"
+__version__ = "0.1.0"  # the one place of the version (pyproject and tuning read it)

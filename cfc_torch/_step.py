@@ -4,6 +4,9 @@ Pure function of tensors: the same code runs eagerly, under torch.compile, and i
 torch.utils.checkpoint segments. Failure handling (SPEC §4, NUMERICS.md):
 - a path fails at t_k when some K_i <= 0, a state is non-finite or beyond ``state_limit``,
   or v is non-finite; it fails at t_{k+1} when its Euler candidate is non-finite;
+- the reason is kept as a PathStatus code (Result.status): at t_k a state beyond
+  ``state_limit``, else a barrier crossed (some K_i <= 0), else a non-finite v; at t_{k+1} a
+  non-finite candidate;
 - a failed path is frozen (its state is carried by torch.where, whose unselected branch
   was computed from sanitised inputs, so no NaN or inf gradient leaks), its v = u = 0 from
   then on and it stops accumulating integrals.
@@ -17,6 +20,8 @@ from typing import NamedTuple
 import torch
 
 from .laws import law_rows
+from .plant import evaluate_channels_first
+from .result import PathStatus
 from .scenario import Scenario
 
 __all__ = ["LoopState", "StepConfig", "step", "SIG_COLUMNS"]
@@ -43,7 +48,9 @@ class LoopState(NamedTuple):
     """The loop carry. B = (P, paths); channels first, so paths are the innermost axis.
 
     Dynamics: x (n, *B), w (n-1, *B), z2 (n-1, *B), r (n, *B), theta (n, *B).
-    Status: failed, violated (*B,) bool; t_failed, t_violated (*B,) (inf when none).
+    Status: failed, violated (*B,) bool; t_failed, t_violated (*B,) (inf when none); status (*B,)
+    the PathStatus code of a failed path (0 while it runs), a float row like the dynamics (the
+    engine packs every float field into one tensor; codes 0-3 are exact in float32).
     Running summaries (*B,): int_e2, int_e2_late, int_u2, int_v2, barrier_x, barrier_xi,
     max_abs_e, max_abs_u, max_abs_v, log_survival (Brownian bridge); (n, *B): peak_x (max |x|/kc),
     peak_xi (max |ξ|/kb), min_margin_x (min kc - |x|), min_margin_xi (min kb - |ξ|).
@@ -56,6 +63,7 @@ class LoopState(NamedTuple):
     theta: torch.Tensor
     failed: torch.Tensor
     t_failed: torch.Tensor
+    status: torch.Tensor
     violated: torch.Tensor
     t_violated: torch.Tensor
     int_e2: torch.Tensor
@@ -121,6 +129,24 @@ def _sum(rows):
     for t in rows[1:]:
         out = out + t
     return out
+
+
+# PathStatus codes as plain floats: dynamo does not trace float() of an IntEnum member.
+_BARRIER_CROSSED, _NON_FINITE, _STATE_LIMIT = (float(int(s)) for s in (PathStatus.BARRIER_CROSSED,
+                                                                     PathStatus.NON_FINITE, PathStatus.STATE_LIMIT))
+
+
+def _stop_reason(old: torch.Tensor, bad_now: torch.Tensor, state_ok: torch.Tensor,
+                 barrier_ok: torch.Tensor) -> torch.Tensor:
+    """The status after index k: the PathStatus of a path failing at t_k, else the old code.
+
+    Chosen by torch.where (no branch on tensor values: the step stays one fused loop). The carry
+    is finite by construction (a non-finite Euler candidate is never carried, see `step`), so a
+    state failing |s| <= state_limit at t_k is one beyond the limit; a path with its states in
+    range and every K_i > 0 failed because v is non-finite.
+    """
+    code = torch.where(~state_ok, _STATE_LIMIT, torch.where(~barrier_ok, _BARRIER_CROSSED, _NON_FINITE))
+    return torch.where(bad_now, code.to(old.dtype), old)
 
 
 def _barrier_bounds(basis, basis_rate, offset, amplitude, n: int) -> tuple[list, list]:
@@ -228,24 +254,26 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
                  w=torch.stack([xd.expand(B), *W], 0), v=v, u=u)
 
     failed = state.failed | bad_now
+    status = _stop_reason(state.status, bad_now, state_ok, laws.barrier_ok)
     t_now = t.expand_as(state.t_failed)
     t_failed = torch.where(bad_now, t_now, state.t_failed)
     if final:
         violated = state.violated | hit
         t_violated = torch.where(hit & ~state.violated, t_now, state.t_violated)
-        return state._replace(failed=failed, t_failed=t_failed, violated=violated, t_violated=t_violated,
-                              **new), rec
+        return state._replace(failed=failed, t_failed=t_failed, status=status, violated=violated,
+                              t_violated=t_violated, **new), rec
 
     # Euler / Euler-Maruyama candidate, derivatives at s_k (SPEC §4 step 4).
     nr = sc.plant.r
-    # The user's plant (eq. 1) sees x as (paths, n): a transposed view of the channels-first
-    # carry, one view per call, and its outputs are read back channels first, (n, *B) and
-    # (n, r, *B). The gradients then stay in rows: a (paths, n) buffer anywhere in the backward
-    # (e.g. one view shared by drift and diffusion, whose gradients add up in that layout) made
-    # the fused VJP strided, and inductor then gave up vectorising it.
-    xs = x_whole.reshape(n, -1)
-    f = sc.plant.drift(t, xs.t()).t().reshape(n, *B).unbind(0)
-    h = sc.plant.diffusion(t, xs.t()).permute(1, 2, 0).reshape(n, nr, *B)
+    # The user's plant (eq. 1) sees x as (paths, n), one transposed view of the channels-first
+    # carry per call, and runs in the carry's layout (plant.evaluate_channels_first): its
+    # outputs come back channels first, (n, *B) and (n, r, *B), and its gradients stay in rows.
+    # A (paths, n) buffer anywhere in the step (a plant's stack(dim=-1), or one view shared by
+    # drift and diffusion, whose gradients add up in that layout) makes inductor's loops strided
+    # and stops it vectorising them.
+    f, h = evaluate_channels_first(sc.plant, t, x_whole.reshape(n, -1))
+    f = f.reshape(n, *B).unbind(0)
+    h = h.reshape(n, nr, *B)
     dW = eps * (dt**0.5)  # (M, r), shared over P
     x_c = []
     for i in range(n):
@@ -264,6 +292,7 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     late_fail = alive_now & ~cand_ok
     t_failed = torch.where(late_fail, t_now + dt, t_failed)
     failed = failed | late_fail
+    status = torch.where(late_fail, _NON_FINITE, status)
     t_hit = torch.where(late_fail & ~over, t_now + dt, t_now)
     hit = hit | late_fail
     violated = state.violated | hit
@@ -295,6 +324,6 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
 
     nxt = state._replace(
         x=carry(x_c, X), w=carry(w_c, W), z2=carry(z2_c, Z2), r=carry(r_c, R), theta=carry(th_c, TH),
-        failed=failed, t_failed=t_failed, violated=violated, t_violated=t_violated, **new,
+        failed=failed, t_failed=t_failed, status=status, violated=violated, t_violated=t_violated, **new,
     )
     return nxt, rec

@@ -16,39 +16,40 @@ __all__ = ["paper_example_1", "paper_example_2", "example_1_drift", "example_1_d
 
 def example_1_drift(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """f + d of table I (erratum E1: the chain terms are x2, x3). x: (paths, 3) -> (paths, 3)."""
-    x1, x2, x3 = x.T  # columns as rows of x.T: stays channels first under torch.compile
+    x1, x2, x3 = x.unbind(-1)
     return torch.stack(
         [
             0.2 * (x2 + x3) + torch.cos(x2),
             0.1 * torch.cos((x1 + x3) * x2) + torch.sin(x1 * x3),
             x2 * x3 + torch.sin(x2) * torch.cos(x1),
         ],
-        dim=0,
-    ).T
+        dim=-1,
+    )
 
 
 def example_1_diffusion(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """h of table I, one Wiener channel. x: (paths, 3) -> (paths, 3, 1)."""
-    x1, x2, x3 = x.T  # columns as rows of x.T: stays channels first under torch.compile
-    return torch.stack([0.3 * (0.2 + torch.sin(x1)), 0.3 * x1 * x2, 0.1 * (1.0 + torch.cos(x3))], dim=0).T[..., None]
+    x1, x2, x3 = x.unbind(-1)
+    return torch.stack([0.3 * (0.2 + torch.sin(x1)), 0.3 * x1 * x2, 0.1 * (1.0 + torch.cos(x3))], dim=-1)[..., None]
 
 
 def example_2_drift(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Eq. (72), the manipulator with a brushed DC motor, minus chain terms and u."""
-    x1, x2, x3 = x.T  # columns as rows of x.T: stays channels first under torch.compile
+    """Eq. (72), the manipulator with a brushed DC motor, minus chain terms and u. x: (paths, 3) -> (paths, 3)."""
+    x1, x2, x3 = x.unbind(-1)
     return torch.stack(
         [
             0.2 * torch.sin(x1 * x2 * x3),
             -2.0 * torch.sin(x1) - x2 + 0.2 * torch.cos(x2 * x3),
             -2.0 * x2 - x3 + x3 * torch.cos(x1 * x2),
         ],
-        dim=0,
-    ).T
+        dim=-1,
+    )
 
 
 def example_2_diffusion(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    x1, x2, x3 = x.T  # columns as rows of x.T: stays channels first under torch.compile
-    return torch.stack([0.15 * torch.cos(x1), torch.sin(0.4 * x1 * x2), 0.1 * torch.sin(x3)], dim=0).T[..., None]
+    """h of eq. (72), one Wiener channel. x: (paths, 3) -> (paths, 3, 1)."""
+    x1, x2, x3 = x.unbind(-1)
+    return torch.stack([0.15 * torch.cos(x1), torch.sin(0.4 * x1 * x2), 0.1 * torch.sin(x3)], dim=-1)[..., None]
 
 
 def paper_example_1() -> Scenario:

@@ -16,7 +16,7 @@ from ._engine import eager_twin, get_engine, pack_gains, pack_state, unpack_stat
 from .barrier import BarrierBounds
 from .gains import Gains
 from .noise import BLOCK, NoiseStream
-from .result import Result
+from .result import EngineInfo, EngineKind, Result
 from .scenario import Scenario
 from .signals import SumOfSines
 
@@ -101,7 +101,7 @@ def _initial_state(sc: Scenario, P: int, M: int, dtype, device) -> LoopState:
     zn = torch.zeros(n, P, M, dtype=dtype, device=device)
     return LoopState(
         x=rep(ini.x), w=rep(ini.w), z2=rep(ini.zeta2), r=rep(ini.r), theta=rep(ini.theta),
-        failed=false, t_failed=inf, violated=false.clone(), t_violated=inf.clone(),
+        failed=false, t_failed=inf, status=zeros.clone(), violated=false.clone(), t_violated=inf.clone(),
         int_e2=zeros, int_e2_late=zeros.clone(), int_u2=zeros.clone(), int_v2=zeros.clone(),
         barrier_x=zeros.clone(), barrier_xi=zeros.clone(), max_abs_e=zeros.clone(), max_abs_u=zeros.clone(),
         max_abs_v=zeros.clone(), log_survival=zeros.clone(), peak_x=zn, peak_xi=zn.clone(),
@@ -162,8 +162,8 @@ def simulate(
             compiled gradient path, keep every step's state when they fit in
             `cfc_torch._adjoint.STORE_ALL_BYTES` (3 GiB; no recomputation), else segments of
             100 steps; on the eager path, no checkpointing.
-        compile: fuse the step with torch.compile (falls back to eager, saying so in
-            Result.engine, where no compiler works).
+        compile: fuse the step with torch.compile (falls back to eager where no compiler works,
+            giving the reason in Result.engine.fallback_reason).
 
     Returns:
         Result (see its docstring for the shapes). Gradients flow from every float output to
@@ -251,10 +251,10 @@ def simulate(
     state = _initial_state(sc, Pn, M, dtype, device)
 
     need_grad = torch.is_grad_enabled() and any(t.requires_grad for t in g)
-    engine_name = "eager"
+    engine = EngineInfo(kind=EngineKind.EAGER)
     eng = None
     if compile:
-        eng, engine_name = _compiled_engine(cfg, state, sig, g, need_grad, M)
+        eng, engine = _compiled_engine(cfg, state, sig, g, need_grad, M)
 
     rec_rows: list[int] = []
     recs: list = []
@@ -263,10 +263,11 @@ def simulate(
         eps_all = noise if stream is None else stream.take(steps)
         segment = checkpoint_every or auto_segment(state, steps)
         state = rollout_with_adjoint(eng, state, sig[:steps], eps_all, g, segment=segment)
-        engine_name += " + adjoint"
+        engine = EngineInfo(kind=EngineKind.COMPILED_ADJOINT)
     elif eng is not None and need_grad:
         # Recording trajectories with gradients: autograd through the eager step.
-        engine_name = "eager (compiled path has no gradient with recorded trajectories; use record_every=None)"
+        engine = EngineInfo(kind=EngineKind.EAGER, fallback_reason="compiled path has no gradient with recorded "
+                            "trajectories; use record_every=None")
         eng = None
     if eng is not None and not (need_grad and record_every is None):
         S, Bm = pack_state(state)
@@ -329,14 +330,14 @@ def simulate(
     return Result(
         t=(torch.tensor(rec_rows, dtype=torch.float64) * dt).to(dtype=dtype, device=device) if record_every else None,
         **traj,
-        failed=out(state.failed), t_failed=out(state.t_failed), violated=out(state.violated),
-        t_violated=out(state.t_violated), int_e2=out(state.int_e2), int_e2_late=out(state.int_e2_late),
-        int_u2=out(state.int_u2), int_v2=out(state.int_v2), barrier_x=out(state.barrier_x),
+        status=out(state.status).to(torch.int64), failed=out(state.failed), t_failed=out(state.t_failed),
+        violated=out(state.violated), t_violated=out(state.t_violated), int_e2=out(state.int_e2),
+        int_e2_late=out(state.int_e2_late), int_u2=out(state.int_u2), int_v2=out(state.int_v2), barrier_x=out(state.barrier_x),
         barrier_xi=out(state.barrier_xi), max_abs_e=out(state.max_abs_e), max_abs_u=out(state.max_abs_u),
         max_abs_v=out(state.max_abs_v), peak_x=out(state.peak_x), peak_xi=out(state.peak_xi),
         min_margin_x=out(state.min_margin_x), min_margin_xi=out(state.min_margin_xi), bridge_crossing=bridge,
         t_final=float(steps * dt), dt=float(dt), steps=steps, barrier_onset=float(barrier_onset),
-        warnings=tuple(reasons), engine=engine_name, final_state=state,
+        warnings=tuple(reasons), engine=engine, final_state=state,
     )
 
 
@@ -359,11 +360,11 @@ def _checkpointed(state, sig, eps, gains, cfg, mask, step_fn):
     return st, recs
 
 
-def _compiled_engine(cfg, state, sig, g, need_grad, M):
+def _compiled_engine(cfg, state, sig, g, need_grad, M) -> tuple:
     """The compiled engine, probed once on the first step; eager (saying why) if compiling fails."""
     eng = get_engine(cfg, True)
-    if eng.name != "compiled":
-        return eng, eng.name
+    if eng.name != "compiled":  # "eager (why)": compiling is switched off
+        return eng, EngineInfo(kind=EngineKind.EAGER, fallback_reason=eng.name.partition("(")[2].rstrip(")") or None)
     S, Bm = pack_state(state)
     G = pack_gains(g).detach().contiguous()
     eps0 = torch.zeros(M, cfg.scenario.plant.r, dtype=sig.dtype, device=sig.device)
@@ -386,8 +387,8 @@ def _compiled_engine(cfg, state, sig, g, need_grad, M):
     for e in engines():
         try:
             probe(e)
-            return e, "compiled"
+            return e, EngineInfo(kind=EngineKind.COMPILED)
         except Exception as exc:  # any compiler failure: the next engine, else eager, said in Result.engine
             first = first or exc
     msg = f"{type(first).__name__}: {str(first).splitlines()[0][:200] if str(first) else ''}"
-    return eager_twin(eng), f"eager (compile failed: {msg})"
+    return eager_twin(eng), EngineInfo(kind=EngineKind.EAGER, fallback_reason=f"compile failed: {msg}")

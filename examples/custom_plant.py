@@ -35,14 +35,14 @@ HERE = Path(__file__).resolve().parent
 
 def drift(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """f(t, x) without the chain terms: x (paths, 2) -> (paths, 2)."""
-    x1, x2 = x.T  # columns as rows of x.T, result built channels first: the fast layout (see Plant)
-    return torch.stack([0.1 * torch.sin(x1), -0.5 * x2 - torch.sin(x1)], dim=0).T
+    x1, x2 = x.unbind(-1)
+    return torch.stack([0.1 * torch.sin(x1), -0.5 * x2 - torch.sin(x1)], dim=-1)
 
 
 def diffusion(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """h(t, x): x (paths, 2) -> (paths, 2, 1), row i is h_i^T."""
-    x1, _ = x.T
-    return torch.stack([0.05 + 0.0 * x1, 0.1 * torch.cos(x1)], dim=0).T[..., None]
+    x1, _ = x.unbind(-1)
+    return torch.stack([0.05 + 0.0 * x1, 0.1 * torch.cos(x1)], dim=-1)[..., None]
 
 
 def scenario() -> cfc_torch.Scenario:

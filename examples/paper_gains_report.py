@@ -31,7 +31,7 @@ def report(scenario, paths: int, horizon: float, dt: float, seed: int, compile: 
     tf = res.t_failed[res.failed]
     tv = res.t_violated[res.violated]
     m.update(
-        scenario=scenario.name, horizon_s=horizon, dt=dt, seed=seed, wall_s=round(wall, 1), engine=res.engine,
+        scenario=scenario.name, horizon_s=horizon, dt=dt, seed=seed, wall_s=round(wall, 1), engine=str(res.engine),
         warnings=list(res.warnings),
         first_violation_s=[float(tv.min()), float(tv.median()), float(tv.max())] if tv.numel() else None,
         failure_time_s=[float(tf.min()), float(tf.median()), float(tf.max())] if tf.numel() else None,

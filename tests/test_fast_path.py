@@ -46,8 +46,8 @@ def test_forward_values_agree(scenario):
     with torch.no_grad():
         plain = C.simulate(scenario, scenario.paper_gains, **kw)
         fast = C.simulate(scenario, scenario.paper_gains, compile=True, **kw)
-    assert fast.engine == "compiled", fast.engine
-    assert plain.engine == "eager"
+    assert str(fast.engine) == "compiled", fast.engine
+    assert str(plain.engine) == "eager"
     for name in SUMMARIES:
         torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-10, atol=1e-10, msg=name)
     assert torch.equal(fast.violated, plain.violated) and torch.equal(fast.failed, plain.failed)
@@ -62,7 +62,7 @@ def test_gradients_agree(scenario):
         _cost(res).backward()
         grads.append({k: v.grad.clone() for k, v in leaves.items()})
         if compile:
-            assert res.engine == "compiled + adjoint", res.engine
+            assert str(res.engine) == "compiled + adjoint", res.engine
     for k in grads[0]:
         assert torch.isfinite(grads[0][k]).all()
         assert grads[0][k].abs().sum() > 0, f"d cost / d {k} is zero: the test would not see a wrong adjoint"
@@ -114,7 +114,7 @@ def test_one_engine_serves_several_path_counts_and_strided_noise(scenario):
             assert not strided.is_contiguous()
             fast = C.simulate(scenario, scenario.paper_gains, noise=strided, compile=True, **kw)
             plain = C.simulate(scenario, scenario.paper_gains, noise=eps, **kw)
-            assert fast.engine == "compiled"
+            assert str(fast.engine) == "compiled"
             torch.testing.assert_close(fast.int_e2, plain.int_e2, rtol=1e-10, atol=1e-12)
             torch.testing.assert_close(fast.peak_x, plain.peak_x, rtol=1e-10, atol=1e-12)
 
@@ -134,7 +134,7 @@ def test_disabling_compile_says_so(scenario, monkeypatch):
     monkeypatch.setenv("CFC_TORCH_NO_COMPILE", "1")
     with torch.no_grad():
         res = C.simulate(scenario, scenario.paper_gains, t_final=0.02, n_paths=2, seed=0, compile=True)
-    assert "compile disabled" in res.engine
+    assert "compile disabled" in str(res.engine)
 
 
 @pytest.mark.slow
@@ -171,7 +171,7 @@ def test_compiler_failures_fall_back_and_say_so(scenario, monkeypatch, fail_cpp,
     with torch.no_grad():
         res = C.simulate(sc, sc.paper_gains, compile=True, **kw)
         plain = C.simulate(sc, sc.paper_gains, **kw)
-    assert res.engine.startswith(expect), res.engine
+    assert str(res.engine).startswith(expect), res.engine
     if fail_python:
-        assert "no compiler (simulated)" in res.engine
+        assert "no compiler (simulated)" in str(res.engine)
     torch.testing.assert_close(res.int_e2, plain.int_e2, rtol=1e-12, atol=0)

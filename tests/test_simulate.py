@@ -56,7 +56,7 @@ def test_population_result_shapes(ex1):
     res = ct.simulate(ex1, g, t_final=steps * 1e-3, n_paths=M, seed=1)
     assert res.x.shape == (steps + 1, P, M, 3) and res.v.shape == (steps + 1, P, M)
     assert res.int_e2.shape == (P, M) and res.peak_x.shape == (P, M, 3) and res.failed.shape == (P, M)
-    m = res.metrics()
+    m = res.metrics_per_candidate()
     assert isinstance(m, list) and len(m) == P and m[0]["paths"] == M
 
 

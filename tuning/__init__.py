@@ -7,7 +7,7 @@ held-out claim), random_search, run (the job pipeline), cli, config, report, plo
 Public names are re-exported here.
 """
 
-__version__ = "0.1.0"
+from cfc_torch import __version__ as __version__  # one version for both packages
 
 from .config import Config as Config
 from .config import ConfigError as ConfigError

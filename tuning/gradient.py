@@ -100,7 +100,7 @@ def minibatch_gradient(scenario: Scenario, space: GainSpace, theta: torch.Tensor
     value = minibatch_loss(res, weights, risk, risk_state)
     value.total.backward()
     grad = th.grad.detach().to(torch.float64).clone()
-    record: dict = {"engine": res.engine}
+    record: dict = {"engine": str(res.engine)}
     if risk is not None:
         record["cvar"] = float(worst_ratio_cvar(res, risk.beta).detach())
     if fd_index:

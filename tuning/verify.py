@@ -351,7 +351,7 @@ def verify_population(
                                      record_every=None, brownian_bridge=s.brownian_bridge,
                                      compile=s.compile)
         seeds_used.append(noise_seed)
-        engine = res.engine
+        engine = str(res.engine)
         for slot, i in enumerate(active):
             acc[i].add(res, slot if len(active) > 1 else None)
         done += m
