@@ -28,12 +28,16 @@ def plot_trajectories(
     seed: int = 0,
     record_every: int = 10,
 ) -> None:
-    """x_i(t) of each gain set (same noise) with ±kc_i(t), and e = x_1 - x_d, to a PNG.
+    """x_i(t) of each gain set (same noise) between the time-varying bounds ±kc_i(t), and e = x_1 - x_d, to a PNG.
+
+    Recorded rows where |x_i| >= kc_i(t) (a constraint violation) are marked with a red x; the
+    reference x_d is drawn on the x_1 panel.
 
     Args:
         gains: {label: gains}, e.g. {"paper": ..., "tuned": ...}.
         paths: paths drawn per gain set (thin lines; the same noise for every set).
         seed: noise seed (use a held-out one, tuning.seeds.seed_for(s, "verify", j)).
+        record_every: plot every m-th step.
     """
     import matplotlib
 
@@ -45,32 +49,42 @@ def plot_trajectories(
     with torch.no_grad():
         res = cfc_torch.simulate(scenario, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed,
                                  record_every=record_every)
-    t = res.t.numpy()
-    kc = scenario.kc.value(res.t.to(torch.float64)).numpy()
+    t = res.t.to(torch.float64)
+    kc = scenario.kc.value(t).numpy()  # (T', n): the constraint bounds at the recorded times
+    x = res.x.to(torch.float64).numpy()  # (T', P, M, n)
+    xd = res.w[:, 0, :, 0].to(torch.float64).numpy()
+    t = t.numpy()
     n = scenario.n
     fig, axes = plt.subplots(n + 1, 1, figsize=(9, 2.2 * (n + 1)), sharex=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    marked = False
     for i in range(n):
         ax = axes[i]
-        ax.plot(t, kc[:, i], "k--", lw=1, label="±kc" if i == 0 else None)
+        ax.plot(t, kc[:, i], "k--", lw=1, label="±kc_i(t)" if i == 0 else None)
         ax.plot(t, -kc[:, i], "k--", lw=1)
+        if i == 0:
+            ax.plot(t, xd[:, 0], "k-", lw=0.8, label="x_d")
         for p, name in enumerate(names):
-            x = res.x[:, p, :, i].numpy()
-            for m in range(x.shape[1]):
-                ax.plot(t, x[:, m], color=colours[p % len(colours)], lw=0.7, alpha=0.8,
+            for m in range(x.shape[2]):
+                ax.plot(t, x[:, p, m, i], color=colours[p % len(colours)], lw=0.7, alpha=0.8,
                         label=name if (m == 0 and i == 0) else None)
+        out = abs(x[..., i]) >= kc[:, i, None, None]  # (T', P, M)
+        rows = out.nonzero()[0]
+        if rows.size:
+            ax.plot(t[rows], x[..., i][out], "rx", ms=4, label="|x_i| >= kc_i" if not marked else None)
+            marked = True
         ax.set_ylabel(f"x_{i + 1}")
     ax = axes[n]
-    xd = res.w[:, 0, :, 0].numpy()
-    for p, name in enumerate(names):
-        e = res.x[:, p, :, 0].numpy() - xd
+    for p in range(len(names)):
+        e = x[:, p, :, 0] - xd
         for m in range(e.shape[1]):
             ax.plot(t, e[:, m], color=colours[p % len(colours)], lw=0.7, alpha=0.8)
     ax.set_ylabel("e = x_1 - x_d")
     ax.set_xlabel("t [s]")
-    axes[0].legend(loc="upper right", fontsize=8)
+    handles = [h for a in axes for h in a.get_legend_handles_labels()[0]]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
     fig.suptitle(f"{scenario.name}: {paths} paths per gain set, same noise (seed {seed})")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
