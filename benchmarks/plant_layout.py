@@ -9,7 +9,8 @@ Paper example 1's plant written two ways, the same maths:
 Each runs through ``simulate(compile=True)``: the forward (record_every=None, no gradient) and a
 gradient (the fused adjoint, "compiled + adjoint"), on the same noise (drawn before the clock),
 float64. Prints the median and best M path-steps/s of each and the ratio natural / channels-first
-(median of the per-repeat ratios).
+(median of the per-repeat ratios), from wall-clock time and from the process's CPU time (on a
+shared machine the CPU time is the steadier measure: waiting for a core does not count).
 """
 
 from __future__ import annotations
@@ -55,26 +56,28 @@ def scenarios() -> dict[str, C.Scenario]:
     }
 
 
-def forward(sc: C.Scenario, eps: torch.Tensor) -> float:
+def forward(sc: C.Scenario, eps: torch.Tensor) -> tuple[float, float]:
+    """(wall, CPU) seconds of a compiled forward without gradient."""
     with torch.no_grad():
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         res = C.simulate(sc, sc.paper_gains, noise=eps, t_final=eps.shape[0] * sc.dt, record_every=None,
-                     compile=True)
-        wall = time.perf_counter() - t
-    assert str(res.engine) == "compiled", res.engine
-    return wall
+                         compile=True)
+        times = time.perf_counter() - t, time.process_time() - c
+    assert res.engine.kind is C.EngineKind.COMPILED, str(res.engine)
+    return times
 
 
-def gradient(sc: C.Scenario, eps: torch.Tensor) -> float:
+def gradient(sc: C.Scenario, eps: torch.Tensor) -> tuple[float, float]:
+    """(wall, CPU) seconds of a compiled forward and its fused adjoint (a cost's gradient)."""
     pg = sc.paper_gains
     leaves = {k: getattr(pg, k).clone().requires_grad_(True) for k in ("c", "a", "gamma", "sigma", "zeta")}
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     res = C.simulate(sc, C.Gains(**leaves), noise=eps, t_final=eps.shape[0] * sc.dt, record_every=None,
                      compile=True)
     (res.int_e2.mean() + 1e-3 * res.int_u2.mean() + res.barrier_x.mean() + res.peak_x.sum()).backward()
-    wall = time.perf_counter() - t
-    assert str(res.engine) == "compiled + adjoint", res.engine
-    return wall
+    times = time.perf_counter() - t, time.process_time() - c
+    assert res.engine.kind is C.EngineKind.COMPILED_ADJOINT, str(res.engine)
+    return times
 
 
 def main() -> None:
@@ -94,13 +97,16 @@ def main() -> None:
             for sc in scs.values():  # compile (and warm) each variant before the clock
                 fn(sc, eps[:10])
                 fn(sc, eps)
-            rates: dict[str, list[float]] = {name: [] for name in scs}
+            rates: dict[str, list[tuple[float, float]]] = {name: [] for name in scs}
             for _ in range(a.repeats):
                 for name, sc in scs.items():
-                    rates[name].append(M * a.steps / fn(sc, eps) / 1e6)
-            ratio = statistics.median(n / c for n, c in zip(rates["natural"], rates["channels-first"], strict=True))
-            cells = "  ".join(f"{name} {statistics.median(r):.3f} / {max(r):.3f}" for name, r in rates.items())
-            print(f"{M:5d} paths {mode:8s}  {cells}  natural/channels-first {ratio:.3f}", flush=True)
+                    rates[name].append(tuple(M * a.steps / s / 1e6 for s in fn(sc, eps)))
+            for clock, j in (("wall", 0), ("cpu", 1)):
+                nat, cf = ([r[j] for r in rates[name]] for name in ("natural", "channels-first"))
+                ratio = statistics.median(x / y for x, y in zip(nat, cf, strict=True))
+                print(f"{M:5d} paths {mode:8s} {clock:4s}  natural {statistics.median(nat):.3f} / {max(nat):.3f}  "
+                      f"channels-first {statistics.median(cf):.3f} / {max(cf):.3f}  natural/channels-first {ratio:.3f}",
+                      flush=True)
 
 
 if __name__ == "__main__":

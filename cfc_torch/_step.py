@@ -178,7 +178,7 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     and elementwise (sums and any/all over channels as chains of + and |/&, no channel axis,
     no stack until the new carry is assembled): under torch.compile the forward step is then
     one vectorised loop over the paths whose intermediates never go to a tensor buffer (with a
-    channel axis inductor made ~20 loops and ~90 buffers of it; issue 4).
+    channel axis inductor makes ~20 loops and ~90 buffers of it).
     """
     sc = cfg.scenario
     n = sc.n

@@ -19,9 +19,11 @@ __all__ = ["Result", "PathStatus", "EngineKind", "EngineInfo"]
 class PathStatus(enum.IntEnum):
     """Why a path stopped: the integer codes of `Result.status` (like diffrax's RESULTS).
 
-    A path that fails is frozen at its failure time (SPEC §4); the first reason found wins.
-    Crossing a constraint |x_i| >= kc_i is not a failure: the path runs on and
-    `Result.violated` flags it.
+    A path that fails is frozen at its failure time (SPEC §4) and keeps the reason found
+    first; at one index a state beyond the limit comes before a crossed barrier, and that
+    before a non-finite v (a non-finite Euler candidate is found at the next index). Crossing
+    a constraint |x_i| >= kc_i is not a failure: the path runs on and `Result.violated` flags
+    it. Compare with the members: ``result.status == PathStatus.BARRIER_CROSSED``.
     """
 
     OK = 0  #: ran to t_final
