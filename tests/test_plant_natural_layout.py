@@ -75,14 +75,16 @@ def _run(sc, eps, compile: bool, grad: bool):
 
 
 def _agree(a, b, rtol):
+    """Same statuses and flags; summaries to rtol and gradients to 1000 rtol (rtol = 0: bit for bit)."""
     (ra, ga), (rb, gb) = a, b
     assert torch.equal(ra.status, rb.status) and torch.equal(ra.failed, rb.failed)
     assert torch.equal(ra.violated, rb.violated)
+    atol = 1e-14 if rtol else 0.0
     for name in SUMMARIES:
-        torch.testing.assert_close(getattr(ra, name), getattr(rb, name), rtol=rtol, atol=1e-14, msg=name)
+        torch.testing.assert_close(getattr(ra, name), getattr(rb, name), rtol=rtol, atol=atol, msg=name)
     for k in ga:
         assert ga[k].abs().sum() > 0, k
-        torch.testing.assert_close(ga[k], gb[k], rtol=1e3 * rtol, atol=1e-14, msg=k)
+        torch.testing.assert_close(ga[k], gb[k], rtol=1e3 * rtol, atol=atol, msg=k)
 
 
 def test_closed_loop_does_not_depend_on_the_plant_layout_eager():
@@ -90,17 +92,18 @@ def test_closed_loop_does_not_depend_on_the_plant_layout_eager():
     eps = _noise(100, 5)
     runs = {k: _run(sc, eps, compile=False, grad=True) for k, sc in scs.items()}
     assert runs["natural"][0].status.tolist() == [0, C.PathStatus.BARRIER_CROSSED, 0, 0, 0]
-    _agree(runs["natural"], runs["channels-first"], rtol=1e-13)
+    _agree(runs["natural"], runs["channels-first"], rtol=0.0)  # the same ops in the same order
 
 
 @pytest.mark.slow
 def test_closed_loop_does_not_depend_on_the_plant_layout_compiled():
-    """Compiled forward and fused adjoint: natural = channels first (to round-off), and = eager."""
+    """Compiled forward and fused adjoint: natural = channels first bit for bit (inductor generates the
+    same forward loop for both), and = eager to round-off."""
     scs = _scenarios()
     eps = _noise(100, 5)
     for grad, kind in ((False, EngineKind.COMPILED), (True, EngineKind.COMPILED_ADJOINT)):
         runs = {k: _run(sc, eps, compile=True, grad=grad) for k, sc in scs.items()}
         for res, _ in runs.values():
             assert res.engine.kind is kind, str(res.engine)
-        _agree(runs["natural"], runs["channels-first"], rtol=1e-12)
+        _agree(runs["natural"], runs["channels-first"], rtol=0.0)
         _agree(runs["natural"], _run(scs["natural"], eps, compile=False, grad=grad), rtol=1e-10)
