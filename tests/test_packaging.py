@@ -4,7 +4,7 @@ the figures and prints the trajectories figure's path."""
 
 from __future__ import annotations
 
-import importlib.util
+import importlib.metadata
 import os
 import shutil
 import subprocess
@@ -33,10 +33,17 @@ def wheel(tmp_path_factory) -> Path:
         shutil.copy(ROOT / name, src / name)
     out = tmp_path_factory.mktemp("dist")
     cmd = [sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "-q", "-w", str(out)]
-    if importlib.util.find_spec("setuptools") is not None:
+    if _setuptools_major() >= 77:  # pyproject's build requirement
         cmd.append("--no-build-isolation")  # the installed setuptools: no download, a few seconds
     subprocess.run(cmd, check=True, capture_output=True, timeout=300)
     return next(out.glob("*.whl"))
+
+
+def _setuptools_major() -> int:
+    try:
+        return int(importlib.metadata.version("setuptools").split(".")[0])
+    except importlib.metadata.PackageNotFoundError:
+        return 0
 
 
 def _metadata(whl: Path):
@@ -56,7 +63,7 @@ def test_the_wheel_ships_the_configs_and_the_licence(wheel):
         assert len(licence) == 1, names
         text = z.read(licence[0]).decode()
     assert text.startswith("MIT License") and "Copyright (c) the cfc-torch authors" in text
-    assert _metadata(wheel)["License"] == "MIT"
+    assert _metadata(wheel)["License-Expression"] == "MIT"
 
 
 def test_one_version_for_the_wheel_and_both_packages(wheel):
