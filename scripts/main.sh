@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# The README's main job: set-up (idempotent), then autotune paper example 1 and print the
-# table of tuned against paper gains (and a 100-candidate random search on the same budget)
-# on the same held-out noise. Results: runs/paper-example-1/. Extra args go to cfc-tune.
+# The README's main job: set-up (idempotent), then autotune paper example 1 (the gains and the
+# barrier bounds kb) and print the table of tuned against paper gains (and a 100-candidate random
+# search on the same budget) on the same held-out noise, and write the trajectories figure (tuned
+# against paper gains on the same noise, between the bounds ±kc_i(t)) and the cost history.
+# Results: runs/paper-example-1/. Extra args go to cfc-tune.
 # `--resume auto` continues the run in $OUT after a Ctrl-C or a kill when its checkpoint is of
 # this same job, starts afresh where there is none, and refuses (exit 2, naming what differs)
 # a checkpoint of another job, e.g. one made with other settings: pick another OUT=... then.
@@ -10,5 +12,14 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 OUT=${OUT:-runs/paper-example-1}
-args=(--preset paper-example-1 --random-search 100 --verify-paths 12000 --out "$OUT")
-exec cfc-tune "${args[@]}" --resume auto "$@"
+args=(--preset paper-example-1 --tune c,a,gamma,sigma,zeta,kb --lr 0.25 --random-search 100 --verify-paths 12000 --out "$OUT")
+args+=(--plots)
+mkdir -p "$OUT"
+stamp="$(mktemp "$OUT/.started.XXXXXX")"  # tells this run's figure from an older one
+trap 'rm -f "$stamp"' EXIT
+status=0
+cfc-tune "${args[@]}" --resume auto "$@" || status=$?
+if [ "$OUT/trajectories.png" -nt "$stamp" ]; then
+  echo "trajectories figure: $OUT/trajectories.png"
+fi
+exit "$status"

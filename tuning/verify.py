@@ -366,7 +366,7 @@ def _simulate_batch(scenario: Scenario, candidates: list[Gains], active: list[in
         res = cfc_torch.simulate(scenario, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed, dtype=dtype,
                                  record_every=None, brownian_bridge=s.brownian_bridge, compile=s.compile)
     parts = {str(i): asdict(_Part.of(res, slot if len(active) > 1 else None, keep)) for slot, i in enumerate(active)}
-    return {"batch": batch, "seed": seed, "paths": paths, "active": list(active), "engine": res.engine, "key": tag,
+    return {"batch": batch, "seed": seed, "paths": paths, "active": list(active), "engine": str(res.engine), "key": tag,
             "parts": parts}
 
 
