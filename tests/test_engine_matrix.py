@@ -85,7 +85,7 @@ def test_a_float32_population_of_three():
     with torch.no_grad():
         plain = C.simulate(sc, gains, **kw)
         fast = C.simulate(sc, gains, compile=True, **kw)
-    assert fast.engine == "compiled", fast.engine
+    assert str(fast.engine) == "compiled", fast.engine
     assert fast.int_e2.shape == (3, 5) and fast.int_e2.dtype == torch.float32
     assert not torch.equal(fast.int_e2[0], fast.int_e2[1]), "the candidates should differ"
     _compare(fast, plain, rtol=2e-4, atol=1e-6)  # float32: the fused kernels round differently
@@ -105,7 +105,7 @@ def test_values_and_gradients_on_a_two_state_plant(r, command_filter, values):
     with torch.no_grad():
         plain = C.simulate(sc, C.Gains(**values), **kw)
         fast = C.simulate(sc, C.Gains(**values), compile=True, **kw)
-    assert fast.engine == "compiled", fast.engine
+    assert str(fast.engine) == "compiled", fast.engine
     _compare(fast, plain, rtol=1e-10, atol=1e-10)
     grads = []
     for compile in (False, True):
@@ -113,7 +113,7 @@ def test_values_and_gradients_on_a_two_state_plant(r, command_filter, values):
         res = C.simulate(sc, gains, compile=compile, **kw)
         _cost(res).backward()
         grads.append({k: v.grad for k, v in leaves.items()})
-        assert res.engine == ("compiled + adjoint" if compile else "eager"), res.engine
+        assert str(res.engine) == ("compiled + adjoint" if compile else "eager"), res.engine
     unused = {"zeta", "zeta_m"} if isinstance(command_filter, C.FirstOrderFilter) else set()  # no ζ in it
     for k, g in grads[0].items():
         if k in unused:  # eager autograd leaves no gradient, the fused adjoint a zero one

@@ -201,7 +201,7 @@ def test_engines_are_cached_by_content_and_the_cache_is_bounded(scenario, monkey
 def test_a_second_backward_through_the_fused_adjoint_is_a_clear_error(scenario):
     leaves, G = _gains(scenario, True)
     res = C.simulate(scenario, G, t_final=0.02, n_paths=2, seed=1, record_every=None, compile=True)
-    assert res.engine == "compiled + adjoint"
+    assert str(res.engine) == "compiled + adjoint"
     loss = res.int_e2.sum()
     loss.backward(retain_graph=True)
     with pytest.raises(RuntimeError, match="second backward"):

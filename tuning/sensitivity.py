@@ -357,7 +357,7 @@ def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings 
         "group_sizes": s.group_sizes(), "seeds": seeds, "t_final": T, "dt": res.dt, "fd_step": s.fd_step,
         "risk_tau": s.risk_tau, "confidence": s.confidence,
         "failed_paths": int(grad_groups[:, 4].sum() - grad_groups[:, 2].sum()),
-        "engine": res.engine, "wall_s": time.perf_counter() - t0, "definitions": DEFINITIONS,
+        "engine": str(res.engine), "wall_s": time.perf_counter() - t0, "definitions": DEFINITIONS,
         "metrics": {name: {"value": _num(mets[0][q]), "ci": [_num(mets[1][q]), _num(mets[2][q])]}
                     for q, name in enumerate(METRICS)},
         "sensitivity": _table(params, ad, fd, mets[0], s.fd_step),
