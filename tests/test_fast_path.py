@@ -165,7 +165,7 @@ def test_compiler_failures_fall_back_and_say_so(scenario, monkeypatch, fail_cpp,
     from cfc_torch import _engine
 
     sc = C.presets.paper_example_1()  # its own object: a fresh engine cache entry
-    monkeypatch.setattr(_engine, "_CACHE", {})
+    monkeypatch.setattr(_engine, "_CACHE", type(_engine._CACHE)())
     monkeypatch.setattr(_engine.torch, "compile", _fake_compile(fail_cpp, fail_python))
     kw = dict(t_final=0.05, n_paths=3, seed=4, record_every=None)
     with torch.no_grad():

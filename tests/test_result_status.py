@@ -99,7 +99,7 @@ def fake_compiler(monkeypatch):
     """torch.compile replaced, and a fresh engine cache; returns a function to choose the failures."""
     from cfc_torch import _engine
 
-    monkeypatch.setattr(_engine, "_CACHE", {})
+    monkeypatch.setattr(_engine, "_CACHE", type(_engine._CACHE)())
 
     def use(**fail):
         monkeypatch.setattr(_engine.torch, "compile", _fake_compile(**fail))
