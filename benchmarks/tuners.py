@@ -244,6 +244,16 @@ def warm_up(setup: Setup) -> float:
     return time.perf_counter() - t0
 
 
+def compiled_frames() -> int:
+    """Frames torch.compile has compiled in this process (0 without dynamo): a run that compiles
+    inside its clock shows up as a rise, recorded next to its wall time."""
+    try:
+        from torch._dynamo.utils import counters
+    except ImportError:
+        return 0
+    return int(counters["frames"]["ok"])
+
+
 # ---------------------------------------------------------------------------- runs
 def run_method(setup: Setup, method: str, seed: int) -> MethodRun:
     s = dataclasses.replace(setup.settings, seed=seed)
@@ -411,21 +421,25 @@ def benchmark(setup: Setup, *, log=print) -> dict[str, Any]:
     t_all = time.perf_counter()
     compile_s = warm_up(setup)
     log(f"compiled in {compile_s:.0f} s")
-    runs = []
+    runs, compiles = [], []
     for seed in setup.seeds:
         for method in setup.methods:
+            before = compiled_frames()
             run = run_method(setup, method, seed)
+            compiles.append(compiled_frames() - before)
             log(f"seed {seed} {method}: {run.spent / 1e6:.1f} of {setup.budget / 1e6:.1f} M path-steps, "
-                f"{run.wall_s:.0f} s, {run.source}, best check score {step_value(run.curve, math.inf):.4g}")
+                f"{run.wall_s:.0f} s, {run.source}, best check score {step_value(run.curve, math.inf):.4g}"
+                + (f" ({compiles[-1]} frames compiled inside the clock)" if compiles[-1] else ""))
             runs.append(run)
     designs = [r.gains for r in runs] + [setup.space.start]
     t_v = time.perf_counter()
+    before = compiled_frames()
     reports = verify_population(setup.scenario, designs, setup.verification)
     verify_s = time.perf_counter() - t_v
     log(f"verified {len(designs)} designs on {setup.verification.paths} held-out paths in {verify_s:.0f} s")
     rows = []
-    for run, rep in zip(runs, reports[:-1], strict=True):
-        rows.append({**run_json(run, setup.space), "verification": rep.to_dict()})
+    for run, rep, n in zip(runs, reports[:-1], compiles, strict=True):
+        rows.append({**run_json(run, setup.space), "compiled_frames": n, "verification": rep.to_dict()})
     s = setup.settings
     data: dict[str, Any] = {
         "scenario": setup.scenario.name,
@@ -447,6 +461,7 @@ def benchmark(setup: Setup, *, log=print) -> dict[str, Any]:
         "reference": {"start": reports[-1].to_dict()},
         "compile_s": compile_s,
         "verify_s": verify_s,
+        "verify_compiled_frames": compiled_frames() - before,
     }
     data["summary"] = summarise(rows, setup.methods)
     data["targets"] = targets(data["summary"], rows)
