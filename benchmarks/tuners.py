@@ -44,6 +44,7 @@ import cfc_torch
 from cfc_torch import ScenarioWarning
 from tuning.baselines import (
     BASELINES,
+    MARGINS,
     BaselineError,
     BaselineSettings,
     Evaluator,
@@ -110,6 +111,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--paths-each", type=int, default=None,
                    help="minibatch paths per candidate (default: a generation costs a tuner iteration)")
     b.add_argument("--sigma0", type=float, default=1.0, help="CMA-ES's initial step in log-gain units (default 1)")
+    b.add_argument("--baseline-margins", choices=MARGINS, default="fixed",
+                   help="fixed: the cost as given; adaptive: failed checks tighten it as the tuner's do")
     v = p.add_argument_group("held-out verification")
     v.add_argument("--verify-paths", type=int, default=12000, help="held-out paths (default 12000)")
     v.add_argument("--verify-batch", type=int, default=1000, help="paths per simulate call (default 1000)")
@@ -181,7 +184,7 @@ def build(args: argparse.Namespace) -> Setup:
                              "path-steps; raise --budget or lower --paths/--check-paths")
         settings = dataclasses.replace(settings, iterations=fit)
     baseline = BaselineSettings.matching(space, settings, popsize=args.popsize, paths=args.paths_each,
-                                         sigma0=args.sigma0)
+                                         sigma0=args.sigma0, margins=args.baseline_margins)
     least = 2 * plan.check + baseline.popsize * baseline.paths * round(minibatch_horizon(scenario, settings)[0]
                                                                        / scenario.dt)
     if budget < least:
@@ -234,7 +237,9 @@ def warm_up(setup: Setup) -> float:
             if fd:
                 run(2 * fd, s.paths, mb_dtype, q0)
     if any(m in BASELINES for m in setup.methods):
-        run(setup.baseline.popsize, setup.baseline.paths, mb_dtype, w.barrier_onset)
+        onsets = margin_onsets(s, w) if setup.baseline.margins == "adaptive" else [w.barrier_onset]
+        for q0 in onsets:
+            run(setup.baseline.popsize, setup.baseline.paths, mb_dtype, q0)
     check_batch = min(s.check_paths, vs.batch)
     for paths in {check_batch, s.check_paths % check_batch} - {0}:
         run(None, paths, v_dtype)
@@ -359,10 +364,11 @@ def _mps(v: float) -> str:
 def markdown(data: dict[str, Any]) -> str:
     """The summary table and the per-seed table, from the JSON data alone."""
     summ, vs = data["summary"], data["verification_settings"]
+    lines: list[str] = []
     head = (f"| method | verified (of {len(data['seeds'])}) | held-out rms_e_late, median | min – max | "
             f"violating / {vs['paths']:,}, median | best check score, median | budget spent, 10⁶ path-steps, "
             "median | wall s, median |")
-    lines = [head, "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += [head, "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for m, s in summ.items():
         lines.append(f"| {m} | {s['verified']} | {_f(s['rms_e_late_median'])} | {_f(s['rms_e_late_min'])} – "
                      f"{_f(s['rms_e_late_max'])} | {s['violations_median']:g} | {_f(s['final_check_score_median'], 4)} "

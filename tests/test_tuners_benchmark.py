@@ -150,6 +150,38 @@ def test_baseline_reports_the_path_steps_it_simulated_and_stays_within_budget(ex
     assert run.source == best["source"] and run.passed_check == best["passed"]
 
 
+@pytest.mark.parametrize("margins", ["fixed", "adaptive"])
+def test_adaptive_margins_tighten_the_cost_after_each_failed_check(ex1, space, monkeypatch, margins):
+    import tuning.baselines as baselines
+
+    def failing(scenario, cands, **kw):  # every check fails, with the fields `better` reads
+        return [{"violations": 1, "paths": 6, "score": 1.0, "passed": False, "rms_e_late": 0.1, "peak": 1.1,
+                 "tail": None, "first_violation_s": 0.01} for _ in cands]
+
+    onsets: list[float] = []
+    real = cfc_torch.simulate
+
+    def recording(*args, **kwargs):
+        onsets.append(kwargs["barrier_onset"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(baselines, "check_entries", failing)
+    monkeypatch.setattr(cfc_torch, "simulate", recording)
+    base = BaselineSettings(popsize=2, paths=2, check_every=1, margins=margins)
+    ev = Evaluator(ex1, space, settings=TINY, weights=CostWeights(), verification=TINY_V)
+    run = run_baseline(make_search("random", space, start=space.to_theta(), settings=base, seed=0), ev,
+                       start=space.to_theta(), budget=ev.check_cost * 6 + 5 * ev.minibatch_cost(2, 2), settings=base)
+    steps = [c["barrier_onset"] for c in run.checks]
+    if margins == "fixed":
+        assert set(steps) == {0.8} and set(onsets) == {0.8}
+    else:  # the tuner's ladder: q0 down 0.05 per failed check of a candidate (not the start's), weights doubled
+        assert len(steps) == 6
+        assert steps == pytest.approx([0.8, 0.8, 0.75, 0.7, 0.65, 0.6])
+        assert [c["penalty_scale"] for c in run.checks] == [1.0, 1.0, 2.0, 4.0, 8.0, 16.0]
+        assert onsets == pytest.approx(steps[1:])  # generation g's cost is the one its check reports
+        assert run.evaluations == 2 * (len(run.checks) - 1)  # the pool is dropped: one check per generation
+
+
 def test_baseline_refuses_a_budget_without_room_for_one_generation(ex1, space):
     base = BaselineSettings(popsize=5, paths=3, check_every=2)
     ev = Evaluator(ex1, space, settings=TINY, weights=CostWeights(), verification=TINY_V)
@@ -165,7 +197,8 @@ def test_generations_cost_what_a_tuner_iteration_costs(space):
     assert base.paths == 96 and base.check_every == s.check_every
 
 
-@pytest.mark.parametrize("bad", [{"popsize": 0}, {"paths": 2.5}, {"check_every": -1}, {"sigma0": 0.0}])
+@pytest.mark.parametrize("bad", [{"popsize": 0}, {"paths": 2.5}, {"check_every": -1}, {"sigma0": 0.0},
+                                 {"margins": "loose"}])
 def test_baseline_settings_name_the_bad_field(bad):
     kw = {"popsize": 4, "paths": 2, "check_every": 1, **bad}
     with pytest.raises(BaselineError, match=f"BaselineSettings.{next(iter(bad))}"):

@@ -22,7 +22,10 @@ A baseline run (`run_baseline`): check the start (as the tuner does), then gener
 the last one, the candidate with the lowest minibatch cost not yet checked goes through the check;
 a generation is only started while the budget still holds it and the check after it; what is left
 buys checks of the next-best unchecked candidates. The result is the best checked candidate by
-`better` (passing first, then the lower performance score).
+`better` (passing first, then the lower performance score). With margins="adaptive" a failed
+check also tightens the minibatch cost by the tuner's own rule (BaselineSettings), so that the
+baselines get the same feedback from the checks as the tuner; with "fixed" they optimise the
+cost as given.
 
 `cma` and `optuna` are optional (`pip install -e ".[bench]"`); only CMAES and TPE import them.
 """
@@ -31,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import torch
@@ -48,6 +51,7 @@ from .verify import VerificationSettings, check_feasible
 __all__ = [
     "BASELINES",
     "CMAES",
+    "MARGINS",
     "TPE",
     "BaselineError",
     "BaselineSettings",
@@ -65,6 +69,7 @@ __all__ = [
 ]
 
 BASELINES = ("random", "cma", "tpe")
+MARGINS = ("fixed", "adaptive")
 
 
 class BaselineError(ValueError):
@@ -198,12 +203,17 @@ class BaselineSettings:
         check_every: check one candidate every this many generations (0: after the last only).
         sigma0: CMA-ES's initial step in y = log(gain - floor) (1.0: a factor e per standard
             deviation).
+        margins: "fixed" (the cost's weights as given) or "adaptive": every failed check
+            tightens the cost as the tuner's does (TunerSettings.margin_step, margin_floor,
+            penalty_growth, penalty_cap: the barrier onset q0 down a step, the barrier and peak
+            weights up a factor) and drops the unchecked candidates, ranked under the laxer cost.
     """
 
     popsize: int
     paths: int
     check_every: int
     sigma0: float = 1.0
+    margins: str = "fixed"
 
     def __post_init__(self) -> None:
         for name, least in (("popsize", 1), ("paths", 1), ("check_every", 0)):
@@ -212,10 +222,12 @@ class BaselineSettings:
                 raise BaselineError(f"BaselineSettings.{name} = {v!r}; give an int >= {least}")
         if not (isinstance(self.sigma0, (int, float)) and math.isfinite(self.sigma0) and self.sigma0 > 0):
             raise BaselineError(f"BaselineSettings.sigma0 = {self.sigma0!r}; give a step > 0 in log-gain units, e.g. 1")
+        if self.margins not in MARGINS:
+            raise BaselineError(f"BaselineSettings.margins = {self.margins!r}; choose one of {', '.join(MARGINS)}")
 
     @classmethod
     def matching(cls, space: GainSpace, settings: TunerSettings, *, popsize: int | None = None,
-                 paths: int | None = None, sigma0: float = 1.0) -> BaselineSettings:
+                 paths: int | None = None, sigma0: float = 1.0, margins: str = "fixed") -> BaselineSettings:
         """Generations that cost what a tuner iteration costs: popsize (default CMA-ES's
         4 + floor(3 ln dim)) x paths = the tuner's minibatch and probe paths, rounded; the
         tuner's check period."""
@@ -223,7 +235,7 @@ class BaselineSettings:
         pop = popsize if popsize is not None else 4 + int(3 * math.log(max(space.dim, 1)))
         per_iteration = settings.paths * (1 + 2 * fd)
         return cls(popsize=pop, paths=paths if paths is not None else max(1, round(per_iteration / pop)),
-                   check_every=settings.check_every, sigma0=sigma0)
+                   check_every=settings.check_every, sigma0=sigma0, margins=margins)
 
 
 class Evaluator:
@@ -235,6 +247,8 @@ class Evaluator:
         best: the best check entry so far (with "theta"), or None.
         curve: (spent, best passing score or None) after every check.
         checks: every check entry, in order (with "theta").
+        onset, scale: the minibatch cost's barrier onset q0 and the factor on its barrier and
+            peak weights (the given weights' q0 and 1 until `tighten`).
     """
 
     def __init__(self, scenario: Scenario, space: GainSpace, *, settings: TunerSettings,
@@ -251,6 +265,20 @@ class Evaluator:
         self.best: dict[str, Any] | None = None
         self.curve: list[tuple[int, float | None]] = []
         self.checks: list[dict[str, Any]] = []
+        self.onset, self.scale = weights.barrier_onset, 1.0
+
+    @property
+    def minibatch_weights(self) -> CostWeights:
+        """The weights of the minibatch cost now (the checks always use the given ones)."""
+        w = self.weights
+        return replace(w, barrier_onset=self.onset, barrier=w.barrier * self.scale, peak=w.peak * self.scale)
+
+    def tighten(self) -> None:
+        """After a failed check, the tuner's rule: q0 down by margin_step (not below margin_floor),
+        the barrier and peak weights times penalty_growth (up to penalty_cap)."""
+        s = self.settings
+        self.onset = max(s.margin_floor, self.onset - s.margin_step)
+        self.scale = min(s.penalty_cap, self.scale * s.penalty_growth)
 
     def minibatch_cost(self, count: int, paths: int) -> int:
         return count * paths * self.steps
@@ -262,9 +290,9 @@ class Evaluator:
         with torch.no_grad():
             res = cfc_torch.simulate(self.scenario, self.space.to_gains(theta), t_final=self.horizon, dt=self.dt,
                                      n_paths=paths, seed=seed_for(self.settings.seed, "tune", index),
-                                     dtype=self.dtype, record_every=None, barrier_onset=self.weights.barrier_onset,
+                                     dtype=self.dtype, record_every=None, barrier_onset=self.onset,
                                      compile=self.settings.compile)
-            cv = cost(res, self.weights)
+            cv = cost(res, self.minibatch_weights)
         self.spent += self.minibatch_cost(theta.shape[0], paths)
         return cv.total.detach().to(torch.float64), cv.violation_fraction.to(torch.float64)
 
@@ -273,7 +301,8 @@ class Evaluator:
         entry = check_entries(self.scenario, [self.space.to_gains(theta)], settings=self.settings,
                               weights=self.weights, verification=self.verification)[0]
         self.spent += self.check_cost
-        entry = {**entry, **extra, "theta": theta.detach().clone(), "spent": self.spent}
+        entry = {**entry, **extra, "theta": theta.detach().clone(), "spent": self.spent, "barrier_onset": self.onset,
+                 "penalty_scale": self.scale}
         self.checks.append(entry)
         if better(entry, self.best):
             self.best = entry
@@ -444,7 +473,10 @@ def run_baseline(search: Search, evaluator: Evaluator, *, start: torch.Tensor, b
     def check_next() -> None:
         pool.sort(key=lambda item: (item[0], item[1]))
         cost_, index, theta = pool.pop(0)
-        ev.check(theta, source=f"candidate {index + 1}", minibatch_cost=cost_)
+        entry = ev.check(theta, source=f"candidate {index + 1}", minibatch_cost=cost_)
+        if s.margins == "adaptive" and not entry["passed"]:
+            ev.tighten()
+            pool.clear()
 
     while ev.spent + gen_cost + ev.check_cost <= budget:
         theta = search.ask(s.popsize)
