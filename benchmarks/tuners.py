@@ -124,6 +124,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=HERE / "results" / "tuners_example1.json")
     p.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "tuners_example1.png")
     p.add_argument("--markdown", type=Path, default=None, help="also write the markdown tables here")
+    p.add_argument("--replot", action="store_true", help="only draw --figure from the existing --out file")
     return p
 
 
@@ -395,13 +396,15 @@ def plot(data: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    for m, s in data["summary"].items():
+    styles = [("-", 2.6), ("--", 2.0), ("-.", 1.6), (":", 1.4)]  # equal curves stay visible on top of each other
+    for k, (m, s) in enumerate(data["summary"].items()):
         pts = [(b / 1e6, med, lo, hi) for b, med, lo, hi in s["curve"]]
         xs = [p[0] for p in pts]
         med = [p[1] if math.isfinite(p[1]) else math.nan for p in pts]
         lo = [p[2] if math.isfinite(p[2]) else math.nan for p in pts]
         hi = [p[3] if math.isfinite(p[3]) else math.nan for p in pts]
-        (line,) = ax.step(xs, med, where="post", label=f"{m} (median)")
+        style, width = styles[k % len(styles)]
+        (line,) = ax.step(xs, med, where="post", label=f"{m} (median)", linestyle=style, linewidth=width)
         ax.fill_between(xs, lo, hi, step="post", alpha=0.2, color=line.get_color(), linewidth=0)
     ax.set_xlabel("budget spent (10⁶ simulated path-steps)")
     ax.set_ylabel("best passing check score\n(tracking + effort, lower is better)")
@@ -479,6 +482,13 @@ def benchmark(setup: Setup, *, log=print) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
+    if args.replot:
+        if not args.out.is_file():
+            print(f"error: --replot: {args.out} does not exist; run the benchmark first", file=sys.stderr)
+            return 2
+        plot(read_json(args.out), args.figure)
+        print(f"wrote {args.figure}")
+        return 0
     try:
         setup = build(args)
         for path in (args.out, args.figure, args.markdown):

@@ -36,7 +36,7 @@ from tuning.verify import VerificationSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import tuners as bench  # noqa: E402
+import tuners as bench
 
 TINY = TunerSettings(iterations=3, paths=4, horizon=0.02, check_every=2, check_paths=6, seed=1, compile=False,
                      patience=None)
@@ -152,7 +152,7 @@ def test_baseline_reports_the_path_steps_it_simulated_and_stays_within_budget(ex
 
 @pytest.mark.parametrize("margins", ["fixed", "adaptive"])
 def test_adaptive_margins_tighten_the_cost_after_each_failed_check(ex1, space, monkeypatch, margins):
-    import tuning.baselines as baselines
+    from tuning import baselines
 
     def failing(scenario, cands, **kw):  # every check fails, with the fields `better` reads
         return [{"violations": 1, "paths": 6, "score": 1.0, "passed": False, "rms_e_late": 0.1, "peak": 1.1,
@@ -285,6 +285,11 @@ def test_benchmark_runs_gradient_and_random_on_one_budget(tmp_path, simulated):
     v = data["verification_settings"]
     held_out = (len(data["runs"]) + 1) * v["paths"] * round(v["t_final"] / v["dt"])
     assert sum(simulated) == sum(r["spent"] for r in data["runs"]) + held_out
+    # The figure can be redrawn from the file alone.
+    again = tmp_path / "again.png"
+    assert bench.main(["--replot", "--out", str(tmp_path / "r.json"), "--figure", str(again)]) == 0
+    assert again.stat().st_size > 1000
+    assert bench.main(["--replot", "--out", str(tmp_path / "none.json"), "--figure", str(again)]) == 2
 
 
 def test_benchmark_runs_all_four_methods(tmp_path):
@@ -319,10 +324,11 @@ def test_benchmark_bad_input_exits_2_naming_the_flag(tmp_path, capsys, flags, fi
     assert not (tmp_path / "r.json").exists()
 
 
-def test_docs_table_is_the_shipped_measurement():
-    """docs/tuners.md shows the table of benchmarks/results/tuners_example1.json, and that file's
-    summary is the median of its runs."""
-    data = json.loads((ROOT / "benchmarks" / "results" / "tuners_example1.json").read_text())
+@pytest.mark.parametrize("name", ["tuners_example1", "tuners_example1_adaptive"])
+def test_docs_table_is_the_shipped_measurement(name):
+    """docs/tuners.md shows the table and the command of each shipped result, the table is the one
+    the file's data gives, and its summary is the median of its runs."""
+    data = json.loads((ROOT / "benchmarks" / "results" / f"{name}.json").read_text())
     docs = (ROOT / "docs" / "tuners.md").read_text()
     assert data["table"] in docs
     assert data["table"] == bench.markdown(data)
@@ -330,4 +336,6 @@ def test_docs_table_is_the_shipped_measurement():
     for m, s in data["summary"].items():
         late = [r["verification"]["metrics"]["rms_e_late"] for r in data["runs"] if r["method"] == m]
         assert s["rms_e_late_median"] == pytest.approx(statistics.median(late))
-    assert (ROOT / "docs" / "figures" / "tuners_example1.png").stat().st_size > 10_000
+        assert all(r["spent"] <= data["budget"]["path_steps"] for r in data["runs"] if r["method"] == m)
+    assert data["verification_settings"]["paths"] == 12_000 and data["verification_settings"]["dtype"] == "float64"
+    assert (ROOT / "docs" / "figures" / f"{name}.png").stat().st_size > 10_000
