@@ -1,8 +1,13 @@
 """Tuners on the same budget: the gradient tuner against random search, CMA-ES and TPE.
 
-    python benchmarks/tuners.py                                   # the tuner's default settings, 3 seeds
-    python benchmarks/tuners.py --iterations 20 --paths 64 --tune-horizon 5 --check-paths 500   # smaller
-    python benchmarks/tuners.py --methods gradient,random --seeds 0 --verify-paths 3000      # a quick look
+    # docs/tuners.md's measurement:
+    python benchmarks/tuners.py --tune c,zeta --iterations 20 --paths 128 --tune-horizon 5 --check-paths 500
+    # cfc-tune's default settings (about 10x that budget):
+    python benchmarks/tuners.py --out /tmp/tuners.json --figure /tmp/tuners.png
+    # a quick look:
+    python benchmarks/tuners.py --methods gradient,random --seeds 0 --verify-paths 3000 --out /tmp/t.json --figure /tmp/t.png
+    # redraw the figure from the results file:
+    python benchmarks/tuners.py --replot
 
 Every method tunes the same design space (--tune, a GainSpace) from the same start, on the
 same minibatch noise, with the same cost, the same check rule (tuning.optimise.check_entries)
@@ -11,14 +16,16 @@ path-steps (tuning.baselines). The budget is the gradient tuner's planned spend 
 settings (minibatch forwards, central-difference probes, checks), unless --budget says
 otherwise (then the tuner gets as many iterations as fit). Every method's final design for
 every seed then runs on the same held-out noise in one population (tuning.verify.verify_population,
-default: the issue's rule, 12,000 paths of 30 s in float64, 95 % Clopper-Pearson bound <= 1e-3).
+default: the project's held-out rule, 12,000 paths of 30 s in float64, 95 % Clopper-Pearson bound <= 1e-3).
 
 Writes a JSON file (per method and seed: design, path-steps spent, wall time, best-checked
 cost against budget, held-out report; the summary and the targets), a cost-versus-budget PNG
 (median and min-max over seeds) and prints the markdown tables (also stored in the JSON).
 Compilation is done before the clocks start (every shape the runs use, for every barrier onset
-the tuner's margin can step to) and reported apart. cma and optuna: pip install -e ".[bench]".
-See docs/tuners.md for the protocol and a measured table.
+the tuner's margin can step to) and reported apart. The default --out and --figure are the
+shipped measurement's files (benchmarks/results/tuners_example1.json,
+docs/figures/tuners_example1.png). cma and optuna: pip install -e ".[bench]".
+See docs/tuners.md for the protocol and the measured tables.
 """
 
 from __future__ import annotations
@@ -325,7 +332,7 @@ def summarise(runs: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str,
 
 
 def targets(summary: dict[str, Any], runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """The issue's two targets, measured: (1) the gradient tuner's median verified rms_e_late
+    """The two targets of the comparison, measured: (1) the gradient tuner's median verified rms_e_late
     beats each baseline's; (2) its median cost-versus-budget curve reaches CMA-ES's median final
     best-checked cost within a third of CMA-ES's median spend (and the same per seed)."""
     out: dict[str, Any] = {}

@@ -303,7 +303,7 @@ def test_benchmark_runs_all_four_methods(tmp_path):
 
 
 def test_benchmark_budget_flag_sets_the_tuners_iterations(tmp_path):
-    args = bench._parser().parse_args([*BENCH_FLAGS, "--budget", "5000"])
+    args = bench._parser().parse_args([*BENCH_FLAGS, "--budget", "5000", "--methods", "gradient,random"])
     setup = bench.build(args)
     assert setup.budget == 5000
     assert setup.plan.planned(setup.settings.iterations) <= 5000 < setup.plan.planned(setup.settings.iterations + 1)
@@ -339,3 +339,14 @@ def test_docs_table_is_the_shipped_measurement(name):
         assert all(r["spent"] <= data["budget"]["path_steps"] for r in data["runs"] if r["method"] == m)
     assert data["verification_settings"]["paths"] == 12_000 and data["verification_settings"]["dtype"] == "float64"
     assert (ROOT / "docs" / "figures" / f"{name}.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("method, module", [("cma", "cma"), ("tpe", "optuna")])
+def test_a_missing_optional_package_is_named_with_the_fix(tmp_path, capsys, monkeypatch, space, method, module):
+    monkeypatch.setitem(sys.modules, module, None)  # import raises ImportError, as when not installed
+    code = bench.main([*BENCH_FLAGS, "--methods", f"gradient,{method}", "--out", str(tmp_path / "r.json")])
+    err = capsys.readouterr().err
+    assert code == 2 and f"needs the {module!r} package" in err and 'pip install -e ".[bench]"' in err
+    with pytest.raises(BaselineError, match=r"optional extra: pip install -e"):
+        make_search(method, space, start=space.to_theta(), settings=BaselineSettings(popsize=2, paths=1,
+                                                                                     check_every=1), seed=0)

@@ -269,7 +269,7 @@ class Evaluator:
 
     @property
     def minibatch_weights(self) -> CostWeights:
-        """The weights of the minibatch cost now (the checks always use the given ones)."""
+        """The weights of the minibatch cost at this point of the run (checks use the given ones)."""
         w = self.weights
         return replace(w, barrier_onset=self.onset, barrier=w.barrier * self.scale, peak=w.peak * self.scale)
 
