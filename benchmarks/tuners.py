@@ -10,8 +10,8 @@
     python benchmarks/tuners.py --replot
 
 Every method tunes the same design space (--tune, a GainSpace) from the same start, on the
-same minibatch noise, with the same cost, the same check rule (tuning.optimise.check_entries)
-and the same selection (tuning.optimise.better), within the same budget of simulated
+same minibatch noise, with the same cost, the same check rule (tuning.checks.check_entries)
+and the same selection (tuning.checks.better), within the same budget of simulated
 path-steps (tuning.baselines). The budget is the gradient tuner's planned spend with the given
 settings (minibatch forwards, central-difference probes, checks), unless --budget says
 otherwise (then the tuner gets as many iterations as fit). Every method's final design for
@@ -63,8 +63,8 @@ from tuning.baselines import (
 )
 from tuning.cost import CostWeights, cost
 from tuning.io import read_json, write_json
-from tuning.optimise import TunerSettings, minibatch_horizon
-from tuning.params import GainSpace, ParamError, gentle_start, parse_tune
+from tuning.settings import TunerSettings, minibatch_horizon
+from tuning.params import KB_EDGE_FRACTION, GainSpace, ParamError, barrier_limits, gentle_start, parse_tune
 from tuning.run import gains_payload, versions
 from tuning.verify import VerificationSettings, verify_population
 
@@ -105,6 +105,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
     g = p.add_argument_group("the gradient tuner (its planned spend is the default budget)")
     g.add_argument("--iterations", type=int, default=40)
+    g.add_argument("--lr", type=float, default=None, help="the tuner's learning rate (default: TunerSettings')")
     g.add_argument("--paths", type=int, default=256, help="minibatch paths (default 256)")
     g.add_argument("--tune-horizon", type=float, default=10.0, help="minibatch horizon in s (default 10)")
     g.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="minibatch precision")
@@ -173,9 +174,13 @@ def build(args: argparse.Namespace) -> Setup:
     start = scenario.paper_gains
     if args.start == "gentle":
         start = gentle_start(start, scenario.n)
-    space = GainSpace(start=start, n=scenario.n, tune=tune)
+    kb_base = (cfc_torch.BarrierBounds.from_signal(scenario.kb)
+               if start.kb is None and isinstance(scenario.kb, cfc_torch.SumOfSines) else None)
+    space = GainSpace(start=start, n=scenario.n, tune=tune, kb_base=kb_base,
+                      kb_limit=barrier_limits(scenario.n, scenario.dt, KB_EDGE_FRACTION), kb_horizon=scenario.t_final)
     patience = None if args.patience == 0 else args.patience
-    settings = TunerSettings(iterations=args.iterations, paths=args.paths, horizon=args.tune_horizon,
+    lr = {} if args.lr is None else {"lr": args.lr}
+    settings = TunerSettings(iterations=args.iterations, paths=args.paths, horizon=args.tune_horizon, **lr,
                              dtype=args.dtype, check_paths=args.check_paths, check_every=args.check_every,
                              patience=patience, compile=args.compile)
     verification = VerificationSettings(paths=args.verify_paths, batch=min(args.verify_batch, args.verify_paths),

@@ -7,6 +7,7 @@ with "what it simulated".
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import statistics
@@ -30,13 +31,16 @@ from tuning.baselines import (
     theta_from_log_excess,
 )
 from tuning.cost import CostWeights
-from tuning.optimise import TunerSettings, better
+from tuning.checks import CheckEntry, better
+from tuning.settings import TunerSettings
 from tuning.params import GainSpace, gentle_start
 from tuning.verify import VerificationSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import tuners as bench
+
+CHECK_FIELDS = {f.name for f in dataclasses.fields(CheckEntry)}
 
 TINY = TunerSettings(iterations=3, paths=4, horizon=0.02, check_every=2, check_paths=6, seed=1, compile=False,
                      patience=None)
@@ -145,9 +149,10 @@ def test_baseline_reports_the_path_steps_it_simulated_and_stays_within_budget(ex
     # The selection is the tuner's rule over its checks.
     best = None
     for c in run.checks:
-        if better(c, best):
-            best = c
-    assert run.source == best["source"] and run.passed_check == best["passed"]
+        entry = CheckEntry.from_dict({k: v for k, v in c.items() if k in CHECK_FIELDS})
+        if better(entry, None if best is None else best[0]):
+            best = (entry, c)
+    assert run.source == best[1]["source"] and run.passed_check == best[0].passed
 
 
 @pytest.mark.parametrize("margins", ["fixed", "adaptive"])
@@ -155,8 +160,8 @@ def test_adaptive_margins_tighten_the_cost_after_each_failed_check(ex1, space, m
     from tuning import baselines
 
     def failing(scenario, cands, **kw):  # every check fails, with the fields `better` reads
-        return [{"violations": 1, "paths": 6, "score": 1.0, "passed": False, "rms_e_late": 0.1, "peak": 1.1,
-                 "tail": None, "first_violation_s": 0.01} for _ in cands]
+        return [CheckEntry(violations=1, paths=6, score=1.0, passed=False, rms_e_late=0.1, peak=1.1,
+                           tail=None, first_violation_s=0.01) for _ in cands]
 
     onsets: list[float] = []
     real = cfc_torch.simulate

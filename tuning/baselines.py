@@ -2,8 +2,8 @@
 
 Every method sees the same design space (a GainSpace), the same minibatch noise (seeds of the
 "tune" role, generation g on `seed_for(seed, "tune", g)` like the tuner's iteration g), the same
-cost (tuning.cost.cost), the same check rule (tuning.optimise.check_entries on the run's check
-batch) and the same selection (tuning.optimise.better). What differs is how candidates are
+cost (tuning.cost.cost), the same check rule (tuning.checks.check_entries on the run's check
+batch) and the same selection (tuning.checks.better). What differs is how candidates are
 proposed:
 
 - random search: log-uniform draws in the box (GainSpace.sample);
@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Protocol
 
 import torch
@@ -43,7 +43,9 @@ import cfc_torch
 from cfc_torch import Gains, Scenario
 
 from .cost import CostWeights, cost
-from .optimise import TuneResult, TunerSettings, better, check_entries, minibatch_horizon, tune
+from .checks import CheckEntry, better, check_entries
+from .optimise import TuneResult, tune
+from .settings import TunerSettings, minibatch_horizon
 from .params import GainSpace
 from .seeds import seed_for
 from .verify import VerificationSettings, check_feasible
@@ -78,13 +80,14 @@ class BaselineError(ValueError):
 
 # ---------------------------------------------------------------------------- coordinates
 def _box(space: GainSpace) -> tuple[torch.Tensor, torch.Tensor]:
-    """(lo, hi) of gain - floor per θ entry, each (dim,) float64 (GainSpace.box by layout)."""
+    """(lo, hi) of gain - floor per θ entry, each (dim,) float64 (GainSpace.limits by layout,
+    so the kb scales keep the sampled loop's per-channel cap)."""
     lo, hi = [], []
-    for name, sl in space.layout():
-        b_lo, b_hi = space.box[name]
-        lo += [float(b_lo)] * (sl.stop - sl.start)
-        hi += [float(b_hi)] * (sl.stop - sl.start)
-    return torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
+    for name, _ in space.layout():
+        g_lo, g_hi = space.limits(name)
+        lo.append(g_lo - space.floor(name))
+        hi.append(g_hi - space.floor(name))
+    return torch.cat(lo), torch.cat(hi)
 
 
 def log_excess_box(space: GainSpace) -> tuple[torch.Tensor, torch.Tensor]:
@@ -166,15 +169,14 @@ class TunerBudget:
         """(path-steps spent, [(path-steps so far, best passing check score or None)] after each
         check), read off the tuner's history: the start's check first, then every record that
         carries a check, ranked with `better` as the tuner ranks them."""
-        start = result.state["start_check"]
-        best = start if start is not None else None
+        best = result.state.start_check
         spent = self.check
         points = [(spent, _score(best))]
         for record in result.history:
             spent += self.iteration
             if "check_passed" in record:
                 spent += self.check
-                entry = {k[len("check_"):]: v for k, v in record.items() if k.startswith("check_")}
+                entry = entry_of_record(record)
                 if better(entry, best):
                     best = entry
                 points.append((spent, _score(best)))
@@ -188,8 +190,45 @@ def check_steps(scenario: Scenario, verification: VerificationSettings) -> int:
     return round(t_final / dt)
 
 
-def _score(entry: dict[str, Any] | None) -> float | None:
-    return float(entry["score"]) if entry is not None and entry["passed"] else None
+def entry_of_record(record: dict[str, Any]) -> CheckEntry:
+    """The CheckEntry of a tuner history record that carries a check (its check_* columns)."""
+    names = {f.name for f in fields(CheckEntry)}
+    return CheckEntry.from_dict({k[len("check_"):]: v for k, v in record.items()
+                                 if k.startswith("check_") and k[len("check_"):] in names})
+
+
+def _score(entry: CheckEntry | None) -> float | None:
+    return float(entry.score) if entry is not None and entry.passed else None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Checked:
+    """A baseline's checked candidate: its check entry, θ (dim,) and where in the run it was.
+
+    Attributes:
+        entry: the check under the tuner's pass rule.
+        theta: the candidate, (dim,) float64.
+        source: "start" or "candidate k" (k-th proposal of the run, from 1).
+        spent: path-steps simulated up to and including this check.
+        barrier_onset, penalty_scale: the minibatch cost's q0 and weight factor at the check.
+        minibatch_cost: the candidate's minibatch cost (None for the start).
+    """
+
+    entry: CheckEntry
+    theta: torch.Tensor
+    source: str
+    spent: int
+    barrier_onset: float
+    penalty_scale: float
+    minibatch_cost: float | None = None
+
+    def record(self) -> dict[str, Any]:
+        """The JSON form: the entry's fields, then where it was (θ left out)."""
+        out = {**self.entry.to_dict(), "source": self.source, "spent": self.spent,
+               "barrier_onset": self.barrier_onset, "penalty_scale": self.penalty_scale}
+        if self.minibatch_cost is not None:
+            out["minibatch_cost"] = self.minibatch_cost
+        return out
 
 
 # ---------------------------------------------------------------------------- evaluation layer
@@ -244,9 +283,9 @@ class Evaluator:
 
     Attributes:
         spent: path-steps simulated so far.
-        best: the best check entry so far (with "theta"), or None.
+        best: the best checked candidate so far, or None.
         curve: (spent, best passing score or None) after every check.
-        checks: every check entry, in order (with "theta").
+        checks: every checked candidate, in order.
         onset, scale: the minibatch cost's barrier onset q0 and the factor on its barrier and
             peak weights (the given weights' q0 and 1 until `tighten`).
     """
@@ -262,9 +301,9 @@ class Evaluator:
         check_feasible(scenario, max(self.horizon, v_horizon), settings.allow_infeasible)
         self.dtype = torch.float32 if settings.dtype == "float32" else torch.float64
         self.spent = 0
-        self.best: dict[str, Any] | None = None
+        self.best: Checked | None = None
         self.curve: list[tuple[int, float | None]] = []
-        self.checks: list[dict[str, Any]] = []
+        self.checks: list[Checked] = []
         self.onset, self.scale = weights.barrier_onset, 1.0
 
     @property
@@ -296,18 +335,18 @@ class Evaluator:
         self.spent += self.minibatch_cost(theta.shape[0], paths)
         return cv.total.detach().to(torch.float64), cv.violation_fraction.to(torch.float64)
 
-    def check(self, theta: torch.Tensor, **extra: Any) -> dict[str, Any]:
-        """One candidate θ (dim,) on the check batch (tuning.optimise.check_entries); kept if `better`."""
+    def check(self, theta: torch.Tensor, *, source: str, minibatch_cost: float | None = None) -> Checked:
+        """One candidate θ (dim,) on the check batch (tuning.checks.check_entries); kept if `better`."""
         entry = check_entries(self.scenario, [self.space.to_gains(theta)], settings=self.settings,
                               weights=self.weights, verification=self.verification)[0]
         self.spent += self.check_cost
-        entry = {**entry, **extra, "theta": theta.detach().clone(), "spent": self.spent, "barrier_onset": self.onset,
-                 "penalty_scale": self.scale}
-        self.checks.append(entry)
-        if better(entry, self.best):
-            self.best = entry
-        self.curve.append((self.spent, _score(self.best)))
-        return entry
+        checked = Checked(entry=entry, theta=theta.detach().clone(), source=source, spent=self.spent,
+                          barrier_onset=self.onset, penalty_scale=self.scale, minibatch_cost=minibatch_cost)
+        self.checks.append(checked)
+        if better(entry, None if self.best is None else self.best.entry):
+            self.best = checked
+        self.curve.append((self.spent, _score(self.best.entry)))
+        return checked
 
 
 # ---------------------------------------------------------------------------- searches
@@ -443,10 +482,6 @@ class MethodRun:
     evaluations: int = 0
 
 
-def _public(entry: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in entry.items() if k != "theta"}
-
-
 def run_baseline(search: Search, evaluator: Evaluator, *, start: torch.Tensor, budget: int,
                  settings: BaselineSettings) -> MethodRun:
     """Run a search on the evaluator within `budget` path-steps (see the module docstring).
@@ -473,8 +508,8 @@ def run_baseline(search: Search, evaluator: Evaluator, *, start: torch.Tensor, b
     def check_next() -> None:
         pool.sort(key=lambda item: (item[0], item[1]))
         cost_, index, theta = pool.pop(0)
-        entry = ev.check(theta, source=f"candidate {index + 1}", minibatch_cost=cost_)
-        if s.margins == "adaptive" and not entry["passed"]:
+        checked = ev.check(theta, source=f"candidate {index + 1}", minibatch_cost=cost_)
+        if s.margins == "adaptive" and not checked.entry.passed:
             ev.tighten()
             pool.clear()
 
@@ -493,10 +528,10 @@ def run_baseline(search: Search, evaluator: Evaluator, *, start: torch.Tensor, b
     while pool and ev.spent + ev.check_cost <= budget:
         check_next()
     best = ev.best
-    return MethodRun(method=search.name, seed=ev.settings.seed, gains=ev.space.to_gains(best["theta"]),
-                     theta=best["theta"], passed_check=bool(best["passed"]), source=best["source"], spent=ev.spent,
+    return MethodRun(method=search.name, seed=ev.settings.seed, gains=ev.space.to_gains(best.theta),
+                     theta=best.theta, passed_check=best.entry.passed, source=best.source, spent=ev.spent,
                      budget=budget, wall_s=time.perf_counter() - t0, curve=list(ev.curve),
-                     checks=[_public(e) for e in ev.checks], generations=generation, evaluations=count)
+                     checks=[c.record() for c in ev.checks], generations=generation, evaluations=count)
 
 
 def run_tuner(scenario: Scenario, space: GainSpace, *, settings: TunerSettings, weights: CostWeights,
@@ -514,15 +549,15 @@ def run_tuner(scenario: Scenario, space: GainSpace, *, settings: TunerSettings, 
     result = tune(scenario, space, settings=settings, weights=weights, verification=verification)
     wall = time.perf_counter() - t0
     spent, curve = plan.curve(result, weights)
-    theta = result.state["best"]["theta"] if result.state["best"] is not None else result.state["theta"]
-    checks = [{"source": "start", **result.state["start_check"]}] + [
-        {"source": f"iteration {r['iteration']}", **{k[len("check_"):]: v for k, v in r.items()
-                                                      if k.startswith("check_")}}
+    state = result.state
+    theta = state.best.theta if state.best is not None else state.theta
+    checks = [{**state.start_check.to_dict(), "source": "start"}] + [
+        {**entry_of_record(r).to_dict(), "source": f"iteration {r['iteration']}"}
         for r in result.history if "check_passed" in r]
     return MethodRun(method="gradient", seed=settings.seed, gains=result.gains, theta=theta.detach().clone(),
                      passed_check=result.passed_check, source=result.source, spent=spent,
                      budget=planned if budget is None else budget, wall_s=wall, curve=curve, checks=checks,
-                     generations=result.state["iteration"], evaluations=result.state["iteration"])
+                     generations=state.iteration, evaluations=state.iteration)
 
 
 def make_search(method: str, space: GainSpace, *, start: torch.Tensor, settings: BaselineSettings,
