@@ -242,7 +242,7 @@ def warm_up(setup: Setup) -> float:
             res = cfc_torch.simulate(sc, gains, t_final=two, n_paths=paths, seed=0, dtype=dtype, record_every=None,
                                      compile=True, **onset)
             if grad:
-                cost(res, w).total.backward()
+                cost(res, w if q0 is None else dataclasses.replace(w, barrier_onset=q0)).total.backward()
 
     if "gradient" in setup.methods:
         for q0 in margin_onsets(s, w):

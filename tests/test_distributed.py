@@ -54,6 +54,32 @@ COMMON = textwrap.dedent("""
         d = rep.to_dict()
         d.pop("wall_s")
         return d
+    def tiny_tune():
+        # 3 Adam steps on a 7-path float64 minibatch (split 4 + 3 over 2 ranks), zeta by central
+        # differences; the iterates after each step and the minibatch losses.
+        from tuning.optimise import tune
+        from tuning.params import GainSpace, gentle_start
+        from tuning.settings import TunerSettings
+        ts = TunerSettings(iterations=3, paths=7, horizon=0.05, dtype="float64", check_every=0, check_paths=6,
+                           seed=2, compile=False, patience=None)
+        vs = VerificationSettings(t_final=0.05, batch=6, compile=False)
+        steps = []
+        space = GainSpace(start=gentle_start(EX1.paper_gains, 3), n=3, tune="c,a,zeta")
+        tune(EX1, space, settings=ts, verification=vs,
+             callback=lambda record, state: steps.append([[record[k] for k in space.labels()], record["cost"],
+                                                         record["paths_simulated"]]))
+        return steps
+    def tiny_random_search():
+        # 7 candidates in groups of 2 (4 groups: 2 per rank), screened and their short list checked.
+        from tuning.params import GainSpace, gentle_start
+        from tuning.random_search import random_search
+        from tuning.settings import TunerSettings
+        ts = TunerSettings(iterations=4, paths=5, horizon=0.05, check_every=2, check_paths=6, seed=3,
+                           compile=False)
+        space = GainSpace(start=gentle_start(EX1.paper_gains, 3), n=3, tune="c,zeta")
+        rs = random_search(EX1, space, candidates=7, settings=ts, group=2,
+                           verification=VerificationSettings(t_final=0.05, batch=6, compile=False))
+        return {"candidates": rs.candidates, "checks": rs.checks, "source": rs.source}
 """)
 
 
@@ -267,6 +293,8 @@ for _ in range(3):
     th = th - 0.05 * distributed.weighted_mean_grad(grad_on(sl, th), sl.stop - sl.start)
     steps.append(th.tolist())
 out["steps"] = steps
+out["tune"] = tiny_tune()
+out["random"] = tiny_random_search()
 print("RESULT " + json.dumps(out))
 """
 
@@ -323,6 +351,28 @@ def test_weighted_gradient_mean_equals_the_union_batch(two_ranks, ex1):
     for got in two_ranks[0]["steps"]:
         th = th - 0.05 * grad_on(th)
         assert got == pytest.approx(th.tolist(), rel=1e-12, abs=0)
+
+
+def test_tuner_steps_on_two_ranks_equal_one_process_with_the_union_batch(two_ranks):
+    """tune under torchrun splits each minibatch (and ζ's probes) over the ranks: the iterates
+    and losses equal one process's on the whole batch, to float64 rounding, bit-identical on the ranks."""
+    ns: dict = {}
+    exec(COMMON, ns)  # noqa: S102 - the same settings as the workers
+    one = ns["tiny_tune"]()
+    assert len(one) == 3 and one[0][0] != one[-1][0]  # three steps that moved
+    assert [[p for *_, p in o["tune"]] for o in two_ranks] == [[4] * 3, [3] * 3] and [p for *_, p in one] == [7] * 3
+    assert [s[:2] for s in two_ranks[0]["tune"]] == [s[:2] for s in two_ranks[1]["tune"]]
+    for (theta, loss, _), (theta1, loss1, _) in zip(two_ranks[0]["tune"], one, strict=True):
+        assert theta == pytest.approx(theta1, rel=1e-9, abs=1e-12) and loss == pytest.approx(loss1, rel=1e-9)
+
+
+def test_random_search_on_two_ranks_equals_one_process(two_ranks):
+    """Each rank screens its own candidate groups; the gathered screening, checks and pick are one process's."""
+    ns: dict = {}
+    exec(COMMON, ns)  # noqa: S102 - the same settings as the workers
+    one = json.loads(json.dumps(ns["tiny_random_search"]()))
+    assert [r["index"] for r in one["candidates"]] == list(range(7))
+    assert two_ranks[0]["random"] == one and two_ranks[1]["random"] == one
 
 
 def test_unweighted_mean_would_differ(ex1):
@@ -478,9 +528,27 @@ def _no_wall(obj):
     return obj
 
 
+def _assert_close(a, b, where="gains.json"):
+    """Equal structure and text, numbers equal to float32 rounding (the tuner's minibatch is
+    split over the ranks, so its sums run in another order)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            _assert_close(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_close(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-4, abs=1e-9), where
+    else:
+        assert a == b, where
+
+
 @pytest.mark.slow
 def test_torchrun_cfc_tune_equals_one_process(tmp_path):
-    """Checks and the held-out verification split over 2 ranks; the gains file is the same."""
+    """Minibatches, checks and the held-out verification split over 2 ranks; the gains file is the
+    same (its numbers to float32 rounding: the minibatch's sums run per rank)."""
     args = ["--preset", "paper-example-1", "--iterations", "1", "--paths", "4", "--horizon", "0.1", "--check-every",
             "1", "--check-paths", "40", "--verify-paths", "60", "--verify-batch", "20", "--no-progress", "--no-compile"]
     one = subprocess.run([sys.executable, "-c", TUNE_MAIN, *args, "--out", str(tmp_path / "one")], env=_env(),
@@ -493,5 +561,5 @@ def test_torchrun_cfc_tune_equals_one_process(tmp_path):
     a, b = (json.loads((tmp_path / n / "gains.json").read_text()) for n in ("one", "two"))
     for d in (a, b):
         d.pop("command"), d.pop("argv")
-    assert _no_wall(a) == _no_wall(b)
+    _assert_close(_no_wall(a), _no_wall(b))
     assert len(list((tmp_path / "two" / "ledger").iterdir())) >= 1

@@ -23,8 +23,7 @@ on the surviving ranks instead of hanging. The timeout is `CFC_DIST_TIMEOUT` sec
 (default 600): the longest a rank may wait for the others in one collective, so it must
 exceed the time of one verification batch.
 
-Splitting a tuner's minibatch (tuning.optimise.tune runs the whole minibatch on every rank;
-this is how a loop splits it, see docs/scaling.md): every
+Splitting a tuner's minibatch (tuning.gradient does it under torchrun, docs/scaling.md): every
 rank draws the union batch's noise ε (steps, paths, r) from the iteration's seed, simulates
 ``ε[:, path_slice(paths)]``, back-propagates its own mean cost, then replaces its gradient by
 ``weighted_mean_grad(theta.grad, count)``. The cost is a mean over paths (tuning.cost), so

@@ -22,6 +22,7 @@ import torch
 import cfc_torch
 from cfc_torch import Gains, Scenario, ScenarioWarning
 
+from . import distributed
 from .cost import CostWeights, cost
 from .checks import better, check_entries
 from .settings import TunerSettings, minibatch_horizon
@@ -96,7 +97,9 @@ def random_search(
     rows: list[dict[str, Any]] = []
     if progress is not None:
         progress(0, candidates)
-    for lo in range(0, candidates, group):
+    starts = list(range(0, candidates, group))
+    for g in distributed.batches_of(len(starts), distributed.rank(), distributed.world_size()):
+        lo = starts[g]  # under torchrun each rank screens its own groups (round robin)
         th = thetas[lo: lo + group]
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", ScenarioWarning)
@@ -109,6 +112,7 @@ def random_search(
                          "violation_fraction": float(cv.violation_fraction[j]), **space.describe(th[j])})
         if progress is not None:
             progress(min(lo + group, candidates), candidates)
+    rows = sorted((r for part in distributed.gather(rows) for r in part), key=lambda r: r["index"])
     n_checks = (s.iterations // s.check_every if s.check_every else 0) + 1  # the tuner's checks of iterates
     order = sorted(range(candidates), key=lambda i: (rows[i]["cost"], i))
     short = order[: max(1, min(n_checks, candidates))]
