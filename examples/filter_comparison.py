@@ -90,7 +90,7 @@ def run(scenarios: dict[str, cfc_torch.Scenario], designs: list[cfc_torch.Gains]
         {variant: {column: tensor (D, paths[, n])}} for COLUMNS, the recorded first batch
         {variant: (t, e (T', D, M))} when record_every is given, and the noise seeds.
     """
-    pop = cfc_torch.Gains.stack(designs)
+    pop = cfc_torch.Gains.stack(designs, kb_default=next(iter(scenarios.values())).kb)
     parts = {v: {c: [] for c in COLUMNS} for v in scenarios}
     traces, seeds = {}, []
     n_batches = (paths + batch - 1) // batch

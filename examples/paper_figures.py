@@ -76,7 +76,7 @@ def record(scenario: cfc_torch.Scenario, designs: list[cfc_torch.Gains], *, path
         NaN after a path's failure, where its state is frozen),
         the metrics of each design (Result.metrics over all paths) and the noise seeds.
     """
-    pop = cfc_torch.Gains.stack(designs)
+    pop = cfc_torch.Gains.stack(designs, kb_default=scenario.kb)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "theta", "r", "u", "v", "xd")}
     summaries: dict[str, list[torch.Tensor]] = {k: [] for k in ("violated", "failed", "int_e2_late", "int_u2")}
     seeds, t = [], None

@@ -48,7 +48,7 @@ def plot_trajectories(
     import matplotlib.pyplot as plt
 
     names = list(gains)
-    pop = Gains.stack([gains[k] for k in names])
+    pop = Gains.stack([gains[k] for k in names], kb_default=scenario.kb)
     with torch.no_grad():
         res = cfc_torch.simulate(scenario, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed,
                                  record_every=record_every)
