@@ -43,7 +43,15 @@ def _gains_line(g: dict) -> str:
         return "[" + ", ".join(f"{x:.3g}" for x in v) + "]"
 
     return (f"c = {vec(g['c'])}, a = {vec(g['a'])}, γ = {vec(g['gamma'])}, σ = {vec(g['sigma'])}, "
-            f"ζ = {g['zeta']:.3g}, ζ_m = {g['zeta_m']:.3g}")
+            f"ζ = {g['zeta']:.3g}, ζ_m = {g['zeta_m']:.3g}" + _kb_text(g.get("kb"), vec))
+
+
+def _kb_text(kb: dict | None, vec) -> str:
+    """The tuned barrier bounds kb_i(t) = offset_i + Σ_k amplitude_ik sin(ω_k t + φ_k), if any."""
+    if kb is None:
+        return ""
+    amp = [a[0] if isinstance(a, list) and len(a) == 1 else a for a in kb["amplitude"]]
+    return f"; barrier bounds kb offset = {vec(kb['offset'])}, amplitude = {vec(amp)} (ω as printed)"
 
 
 def headline_table(shipped: dict) -> str:
