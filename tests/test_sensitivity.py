@@ -80,7 +80,9 @@ def test_cli_table_matches_its_json_and_the_plot_is_written(tmp_path, capsys):
     text = capsys.readouterr().out
     rep = json.loads(out.read_text())
     rows = rep["sensitivity"]
-    assert list(rows) == [p.label for p in S.parameters(ct.presets.paper_example_1().paper_gains, 3)]
+    ex1 = ct.presets.paper_example_1()
+    assert list(rows) == [p.label for p in S.parameters(ex1.paper_gains, 3, S.barrier_base(ex1, ex1.paper_gains))]
+    assert list(rows)[-3:] == ["kb_1", "kb_2", "kb_3"]  # the printed bounds are design parameters too
     assert rep["paths"] == 4 and rep["groups"] == 2 and rep["group_sizes"] == [2, 2] and len(set(rep["seeds"])) == 2
     for label, row in rows.items():
         switching = label in ("zeta", "zeta_m")
@@ -173,3 +175,24 @@ def test_docs_show_the_shipped_reports():
         # the issue's target on the shipped run: autodiff within 15 % of the central difference
         assert abs(c1["rms_e_late"] - c1["rms_e_late_fd"]) <= 0.15 * abs(c1["rms_e_late_fd"])
         assert (ROOT / "docs" / "figures" / f"sensitivity_{name}.png").stat().st_size > 20_000
+
+
+def test_the_designs_own_barrier_bounds_are_simulated_and_are_parameters(ex1):
+    """A design that carries kb runs with its bounds (not the scenario's), and kb_i's log-scale is a
+    parameter whose pathwise gradient matches the central difference."""
+    from tuning.seeds import seed_for
+
+    kb = ct.BarrierBounds.from_signal(ex1.kb).scaled(torch.tensor([1.0, 1.3, 1.0], dtype=torch.float64))
+    design = ex1.paper_gains.with_kb(kb)
+    sc = dataclasses.replace(ex1, command_filter=ct.FirstOrderFilter(tau=0.05))  # no sign() switching
+    settings = S.SensitivitySettings(paths=4, groups=2, t_final=0.3, fd_step=1e-4, seed=3)
+    rep = S.sensitivity(sc, design, settings)
+    rows = rep["sensitivity"]
+    assert [rows[f"kb_{i}"]["value"] for i in (1, 2, 3)] == pytest.approx(kb.offset.tolist())
+    u2 = sum(float(ct.simulate(sc, design, t_final=0.3, n_paths=2, seed=seed_for(3, "verify", g),
+                               record_every=None).int_u2.sum()) for g in range(2))
+    assert rep["metrics"]["rms_u"]["value"] == pytest.approx((u2 / (4 * 0.3)) ** 0.5, rel=1e-12)
+    for i in (1, 2, 3):
+        row = rows[f"kb_{i}"]
+        assert row["rms_u_autodiff"] == pytest.approx(row["rms_u_fd"], rel=1e-3, abs=1e-9)
+    assert abs(rows["kb_2"]["rms_u"]) > 1e-4  # kb_2 enters K_2 and moves the control

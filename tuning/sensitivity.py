@@ -199,8 +199,20 @@ class Parameter:
     value: float
 
 
-def parameters(gains: Gains, n: int) -> list[Parameter]:
-    """c_1..c_n, a_*, gamma_*, sigma_*, zeta, and zeta_m when the gains fix it (not tied to ζ)."""
+def barrier_base(scenario: Scenario, gains: Gains) -> cfc_torch.BarrierBounds | None:
+    """The design's barrier bounds kb_i(t): the gains' own, else the scenario's when they are sines
+    (None otherwise: kb is then not a parameter)."""
+    if gains.kb is not None:
+        return gains.kb
+    if isinstance(scenario.kb, cfc_torch.SumOfSines):
+        return cfc_torch.BarrierBounds.from_signal(scenario.kb)
+    return None
+
+
+def parameters(gains: Gains, n: int, kb: cfc_torch.BarrierBounds | None = None) -> list[Parameter]:
+    """c_1..c_n, a_*, gamma_*, sigma_*, zeta, zeta_m when the gains fix it (not tied to ζ), and
+    kb_1..kb_n (a scale on kb_i(t)'s offset and amplitude together, as the tuner's; value: the
+    offset) when the design's bounds are given."""
     out = []
     for name in _CHANNEL:
         vals = getattr(gains, name).detach().to(torch.float64).reshape(-1).expand(n).tolist()
@@ -208,21 +220,34 @@ def parameters(gains: Gains, n: int) -> list[Parameter]:
     out.append(Parameter("zeta", "zeta", None, float(gains.zeta)))
     if gains.zeta_m is not None:
         out.append(Parameter("zeta_m", "zeta_m", None, float(gains.zeta_m)))
+    if kb is not None:
+        out += [Parameter(f"kb_{i + 1}", "kb", i, float(v)) for i, v in enumerate(kb.offset.tolist())]
     return out
 
 
-def _log_base(gains: Gains, n: int) -> dict[str, torch.Tensor]:
-    """log of every gain field, float64: (n,) for channel gains, () for ζ (and ζ_m if fixed)."""
+def _log_base(gains: Gains, n: int, kb: cfc_torch.BarrierBounds | None = None) -> dict[str, torch.Tensor]:
+    """log of every gain field, float64: (n,) for channel gains, () for ζ (and ζ_m if fixed), and
+    (n,) zeros for the log-scales of kb when the bounds are given."""
     out = {name: getattr(gains, name).detach().to(torch.float64).reshape(-1).expand(n).log() for name in _CHANNEL}
     out["zeta"] = gains.zeta.detach().to(torch.float64).reshape(()).log()
     if gains.zeta_m is not None:
         out["zeta_m"] = gains.zeta_m.detach().to(torch.float64).reshape(()).log()
+    if kb is not None:
+        out["kb"] = torch.zeros(n, dtype=torch.float64)
     return out
 
 
-def _population(logs: dict[str, torch.Tensor]) -> Gains:
-    """Gains from log-gains shaped (P, n) / (P,); ζ_m tied to ζ (SPEC §3.5) when absent."""
-    return Gains(**{k: v.exp() for k, v in logs.items()})
+def _population(logs: dict[str, torch.Tensor], kb: cfc_torch.BarrierBounds | None = None) -> Gains:
+    """Gains from log-gains shaped (P, n) / (P,); ζ_m tied to ζ (SPEC §3.5) when absent; with
+    bounds, kb_i(t) scaled by exp(logs["kb"]) (P, n), differentiably."""
+    gains = Gains(**{k: v.exp() for k, v in logs.items() if k != "kb"})
+    if kb is None:
+        return gains
+    scale = logs["kb"].exp()
+    bounds = cfc_torch.BarrierBounds(offset=scale * kb.offset.to(scale.dtype),
+                                     amplitude=scale.unsqueeze(-1) * kb.amplitude.to(scale.dtype),
+                                     omega=kb.omega, phase=kb.phase)
+    return gains.with_kb(bounds)
 
 
 def _shifted(base: dict[str, torch.Tensor], params: Sequence[Parameter], h: float) -> dict[str, torch.Tensor]:
@@ -270,14 +295,14 @@ def _simulate(scenario: Scenario, gains: Gains, m: int, seed: int, s: Sensitivit
 
 
 def _autodiff_group(scenario: Scenario, base: dict[str, torch.Tensor], params: Sequence[Parameter], m: int,
-                    seed: int, s: SensitivitySettings) -> tuple[torch.Tensor, torch.Tensor, cfc_torch.Result]:
+                    seed: int, s: SensitivitySettings, kb: cfc_torch.BarrierBounds | None = None) -> tuple[torch.Tensor, torch.Tensor, cfc_torch.Result]:
     """Sums (5,) at the gains and d(sums)/d log p (k, 3) for the three metric sums, on one group.
 
     Three identical candidates in one population, candidate q carrying metric q's sum in the
     loss: one backward gives the three gradients.
     """
     leaves = {k: v.expand(3, *v.shape).clone().requires_grad_(True) for k, v in base.items()}
-    res = _simulate(scenario, _population(leaves), m, seed, s)
+    res = _simulate(scenario, _population(leaves, kb), m, seed, s)
     sums = _sums(res, s.risk_tau)  # (3, 5)
     loss = sums[0, 0] + sums[1, 1] + sums[2, 3]
     grads = torch.autograd.grad(loss, list(leaves.values()), allow_unused=True)
@@ -291,10 +316,10 @@ def _autodiff_group(scenario: Scenario, base: dict[str, torch.Tensor], params: S
 
 
 def _fd_group(scenario: Scenario, base: dict[str, torch.Tensor], params: Sequence[Parameter], m: int, seed: int,
-              s: SensitivitySettings) -> torch.Tensor:
+              s: SensitivitySettings, kb: cfc_torch.BarrierBounds | None = None) -> torch.Tensor:
     """Sums (2k, 5) of the 2k shifted candidates on the group's noise (no gradient)."""
     with torch.no_grad():
-        res = _simulate(scenario, _population(_shifted(base, params, s.fd_step)), m, seed, s)
+        res = _simulate(scenario, _population(_shifted(base, params, s.fd_step), kb), m, seed, s)
         return _sums(res, s.risk_tau)
 
 
@@ -343,10 +368,11 @@ def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings 
     if gains.population is not None:
         raise SensitivityError("gains have a population dimension; give one candidate (Gains.select(i))")
     gains.broadcast(scenario.n, dtype=torch.float64, device="cpu")  # channel count (GainsError) before any run
-    params = parameters(gains, scenario.n)
+    kb = barrier_base(scenario, gains)
+    params = parameters(gains, scenario.n, kb)
     seeds = [seed_for(s.seed, "verify", g) for g in range(s.n_groups)]
     t0 = time.perf_counter()
-    grad_groups, fd_groups, res = _run_groups(scenario, gains, params, seeds, s, progress)
+    grad_groups, fd_groups, res = _run_groups(scenario, gains, params, kb, seeds, s, progress)
     T, Tl = res.steps * res.dt, res.late_duration
     k = len(params)
     ad = [t.reshape(k, 3) for t in jackknife(grad_groups, _gradient_estimator(k, T, Tl), s.confidence)]
@@ -376,23 +402,23 @@ DEFINITIONS = {
 }
 
 
-def _run_groups(scenario: Scenario, gains: Gains, params: Sequence[Parameter], seeds: list[int],
-                s: SensitivitySettings, progress: Callable[[int, int], None] | None):
+def _run_groups(scenario: Scenario, gains: Gains, params: Sequence[Parameter], kb: cfc_torch.BarrierBounds | None,
+                seeds: list[int], s: SensitivitySettings, progress: Callable[[int, int], None] | None):
     """Per group: [sums (5), d sums (k*3)] by autodiff and the 2k shifted candidates' sums.
 
     Returns (G, 5 + 3k) and (G, 10k) tensors and the last Result (for the horizon and engine).
     """
-    base = _log_base(gains, scenario.n)
+    base = _log_base(gains, scenario.n, kb)
     grad_rows, fd_rows = [], []
     total = 2 * len(seeds)
     if progress is not None:
         progress(0, total)
     for g, (m, seed) in enumerate(zip(s.group_sizes(), seeds, strict=True)):
-        sums, d, res = _autodiff_group(scenario, base, params, m, seed, s)
+        sums, d, res = _autodiff_group(scenario, base, params, m, seed, s, kb)
         grad_rows.append(torch.cat([sums, d.reshape(-1)]))
         if progress is not None:
             progress(2 * g + 1, total)
-        fd_rows.append(_fd_group(scenario, base, params, m, seed, s).reshape(-1))
+        fd_rows.append(_fd_group(scenario, base, params, m, seed, s, kb).reshape(-1))
         if progress is not None:
             progress(2 * g + 2, total)
     return torch.stack(grad_rows), torch.stack(fd_rows), res
