@@ -1,6 +1,6 @@
 """The tracking/safety trade-off of example 1 over (c_1, ζ, kb_2): what designs can reach at all.
 
-    python examples/frontier.py                              # 16 designs x 2,000 paths of 30 s (~15 min, 1 core)
+    python examples/frontier.py                              # 16 designs x 2,000 paths of 30 s (~5 min, 1 core)
     python examples/frontier.py --kb2 1 --zeta 7,9,12        # the gains alone, the printed bounds
     python examples/frontier.py --paths 200 --horizon 5      # a quick look
 

@@ -1,0 +1,37 @@
+"""docs/reproducing.md's frontier table is the shipped frontier run (examples/results/frontier_example_1.json)."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _doc_rows() -> list[list[str]]:
+    text = (ROOT / "docs" / "reproducing.md").read_text(encoding="utf-8")
+    head = text.index("| c_1 | kb_2 scale | violating / 2,000 |")
+    rows = []
+    for line in text[head:].splitlines()[2:]:
+        line = line.strip()
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip("|").split("|")])
+    return rows
+
+
+def test_frontier_table_rows_are_the_shipped_runs():
+    runs = json.loads((ROOT / "examples" / "results" / "frontier_example_1.json").read_text())
+    by_design = {(r["c1"], r["kb2_scale"]): r for r in runs}
+    rows = _doc_rows()
+    assert len(rows) >= 8
+    for c1, kb2, viol, upper, est, late in rows:
+        r = by_design[(float(c1), float(kb2))]
+        assert int(viol) == r["violations"] and r["paths"] == 2000
+        assert float(upper) == pytest.approx(r["upper"], rel=0.05)
+        assert float(est) == pytest.approx(r["tail_probability"], rel=0.05)
+        assert float(late) == pytest.approx(r["rms_e_late"], abs=6e-4)
+    assert re.search(r"python examples/frontier\.py", (ROOT / "docs" / "reproducing.md").read_text())
