@@ -1,7 +1,7 @@
 """Tuners on the same budget: the gradient tuner against random search, CMA-ES and TPE.
 
     # docs/tuners.md's measurement:
-    python benchmarks/tuners.py --tune c,zeta --iterations 20 --paths 128 --tune-horizon 5 --check-paths 500
+    python benchmarks/tuners.py --tune c,zeta,kb --iterations 20 --paths 128 --tune-horizon 5 --check-paths 500 --lr 0.25
     # cfc-tune's default settings (about 10x that budget):
     python benchmarks/tuners.py --out /tmp/tuners.json --figure /tmp/tuners.png
     # a quick look:
@@ -23,8 +23,8 @@ cost against budget, held-out report; the summary and the targets), a cost-versu
 (median and min-max over seeds) and prints the markdown tables (also stored in the JSON).
 Compilation is done before the clocks start (every shape the runs use, for every barrier onset
 the tuner's margin can step to) and reported apart. The default --out and --figure are the
-shipped measurement's files (benchmarks/results/tuners_example1.json,
-docs/figures/tuners_example1.png). cma and optuna: pip install -e ".[bench]".
+shipped measurement's files (benchmarks/results/tuners_example1_kb.json,
+docs/figures/tuners_example1_kb.png). cma and optuna: pip install -e ".[bench]".
 See docs/tuners.md for the protocol and the measured tables.
 """
 
@@ -129,8 +129,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="simulate's compiled path, as cfc-tune uses it (default on)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
-    p.add_argument("--out", type=Path, default=HERE / "results" / "tuners_example1.json")
-    p.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "tuners_example1.png")
+    p.add_argument("--out", type=Path, default=HERE / "results" / "tuners_example1_kb.json")
+    p.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "tuners_example1_kb.png")
     p.add_argument("--markdown", type=Path, default=None, help="also write the markdown tables here")
     p.add_argument("--replot", action="store_true", help="only draw --figure from the existing --out file")
     return p
