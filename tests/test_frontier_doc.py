@@ -35,3 +35,17 @@ def test_frontier_table_rows_are_the_shipped_runs():
         assert float(est) == pytest.approx(r["tail_probability"], rel=0.05)
         assert float(late) == pytest.approx(r["rms_e_late"], abs=6e-4)
     assert re.search(r"python examples/frontier\.py", (ROOT / "docs" / "reproducing.md").read_text())
+
+
+def test_example_2_with_kb_table_is_the_shipped_run():
+    data = json.loads((ROOT / "examples" / "results" / "paper_example_2_amended_kb.json").read_text())
+    text = (ROOT / "docs" / "reproducing.md").read_text(encoding="utf-8")
+    head = text.index("| 3,000 held-out paths, 30 s | paper | start (gentle) | random search's pick | tuned")
+    rows = {r.split("|")[1].strip(): [c.strip() for c in r.strip().strip("|").split("|")[1:]]
+            for r in text[head:].splitlines()[2:5]}
+    reps = [data["comparison"][k]["verification"] for k in ("paper", "start", "random search", "tuned")]
+    assert [int(c.split()[0].replace(",", "")) for c in rows["violating paths"]] == [r["violations"] for r in reps]
+    assert [float(c) for c in rows["95 % upper bound"]] == pytest.approx([r["upper"] for r in reps], abs=5e-4)
+    assert not data["verified"] and data["selected"] in text[head:head + 200]
+    assert data["command"].startswith("cfc-tune --config tuning/configs/paper_example_2_amended.toml --tune "
+                                      "c,a,gamma,sigma,zeta,kb --random-search 100 --out runs/ex2-kb")
