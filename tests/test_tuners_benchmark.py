@@ -329,7 +329,7 @@ def test_benchmark_bad_input_exits_2_naming_the_flag(tmp_path, capsys, flags, fi
     assert not (tmp_path / "r.json").exists()
 
 
-@pytest.mark.parametrize("name", ["tuners_example1_kb"])
+@pytest.mark.parametrize("name", ["tuners_example1_kb", "tuners_example1_full"])
 def test_docs_table_is_the_shipped_measurement(name):
     """docs/tuners.md shows the table and the command of each shipped result, the table is the one
     the file's data gives, and its summary is the median of its runs."""
