@@ -97,8 +97,8 @@ def test_example_tables_match_direct_simulation(tmp_path, capsys, ex1):
         assert lo < row["rms_e_late"][0] < hi
     # The markdown shows the JSON's numbers.
     for r in data["rows"]:
-        late = r["rms_e_late"][0]  # NaN where every path of the row failed; the table says n/a
-        shown = "n/a" if math.isnan(late) else f"{late:.4g}"
+        late = r["rms_e_late"][0]  # "n/a" (or NaN) where every path of the row failed
+        shown = "n/a" if isinstance(late, str) or math.isnan(late) else f"{late:.4g}"
         line = next(ln for ln in md.splitlines() if ln.startswith(f"| {r['description']} |") and shown in ln
                     and f"{r['violations']} / {r['paths']}" in ln)
         assert f"{r['violations']} / {r['paths']}" in line and f"{r['violation_upper']:.3g}" in line
