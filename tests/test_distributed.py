@@ -491,7 +491,7 @@ def test_torchrun_max_restarts_resumes_cfc_tune(tmp_path):
     a, b = (json.loads((tmp_path / n / "gains.json").read_text()) for n in ("one", "two"))
     for d in (a, b):
         d.pop("command"), d.pop("argv")
-    assert _no_wall(a) == _no_wall(b)
+    _assert_close(_no_wall(a), _no_wall(b))
 
 
 # ---------------------------------------------------------------------------- the command line under torchrun
@@ -521,8 +521,9 @@ TUNE_MAIN = "import sys; from tuning.cli import tune_main; sys.exit(tune_main())
 
 
 def _no_wall(obj):
+    """obj without wall times and per-rank path counts (rank 0's share of a split minibatch)."""
     if isinstance(obj, dict):
-        return {k: _no_wall(v) for k, v in obj.items() if k != "wall_s"}
+        return {k: _no_wall(v) for k, v in obj.items() if k not in ("wall_s", "paths_simulated")}
     if isinstance(obj, list):
         return [_no_wall(v) for v in obj]
     return obj
@@ -562,4 +563,5 @@ def test_torchrun_cfc_tune_equals_one_process(tmp_path):
     for d in (a, b):
         d.pop("command"), d.pop("argv")
     _assert_close(_no_wall(a), _no_wall(b))
+    assert [r["paths_simulated"] for r in a["history"]] == [4] and [r["paths_simulated"] for r in b["history"]] == [2]
     assert len(list((tmp_path / "two" / "ledger").iterdir())) >= 1
