@@ -44,7 +44,7 @@ def _count(event: str) -> bool:
 def _phase(caller: str, seed: int | None) -> str:
     if caller.endswith("random_search.py"):
         return "random-search"
-    if caller.endswith("optimise.py"):
+    if caller.endswith(("optimise.py", "gradient.py")):  # the minibatches and their probes
         return "tune"
     offset = (seed or 0) % BLOCK_SIZE
     return "check" if ROLES["check"][0] <= offset < ROLES["check"][1] else "verify"
