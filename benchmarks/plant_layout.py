@@ -3,7 +3,8 @@
     python benchmarks/plant_layout.py [--paths 256 4096] [--steps 1000] [--repeats 5] [--threads 1]
 
 Paper example 1's plant written two ways, the same maths:
-- natural: ``x1, x2, x3 = x.unbind(-1)`` ... ``torch.stack([...], dim=-1)``;
+- natural: the preset's own plant (``cfc_torch.presets.example_1_drift``, ``example_1_diffusion``):
+  ``x1, x2, x3 = x.unbind(-1)`` ... ``torch.stack([...], dim=-1)``;
 - channels-first: ``x1, x2, x3 = x.T`` ... ``torch.stack([...], dim=0).T`` (rows of the
   library's channels-first carry).
 Each runs through ``simulate(compile=True)``: the forward (record_every=None, no gradient) and a
@@ -25,17 +26,6 @@ import torch
 import cfc_torch as C
 
 
-def natural_drift(t, x):
-    x1, x2, x3 = x.unbind(-1)
-    return torch.stack([0.2 * (x2 + x3) + torch.cos(x2), 0.1 * torch.cos((x1 + x3) * x2) + torch.sin(x1 * x3),
-                        x2 * x3 + torch.sin(x2) * torch.cos(x1)], dim=-1)
-
-
-def natural_diffusion(t, x):
-    x1, x2, x3 = x.unbind(-1)
-    return torch.stack([0.3 * (0.2 + torch.sin(x1)), 0.3 * x1 * x2, 0.1 * (1.0 + torch.cos(x3))], dim=-1)[..., None]
-
-
 def channels_first_drift(t, x):
     x1, x2, x3 = x.T
     return torch.stack([0.2 * (x2 + x3) + torch.cos(x2), 0.1 * torch.cos((x1 + x3) * x2) + torch.sin(x1 * x3),
@@ -51,7 +41,7 @@ def scenarios() -> dict[str, C.Scenario]:
     base = C.presets.paper_example_1()
     return {
         name: dataclasses.replace(base, plant=C.Plant(drift=f, diffusion=h, n=3, r=1, name=name))
-        for name, f, h in (("natural", natural_drift, natural_diffusion),
+        for name, f, h in (("natural", C.presets.example_1_drift, C.presets.example_1_diffusion),
                            ("channels-first", channels_first_drift, channels_first_diffusion))
     }
 

@@ -5,6 +5,8 @@ gradients, eagerly and compiled (forward and fused adjoint)."""
 from __future__ import annotations
 
 import dataclasses
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -12,6 +14,9 @@ import torch
 import cfc_torch as C
 from cfc_torch import EngineKind
 from cfc_torch.noise import make_noise
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from plant_layout import channels_first_diffusion, channels_first_drift  # the same plant, channels first
 
 F64 = torch.float64
 SUMMARIES = ("int_e2", "int_e2_late", "int_u2", "int_v2", "barrier_x", "barrier_xi", "max_abs_e", "max_abs_u",
@@ -27,17 +32,6 @@ def natural_drift(t, x):
 def natural_diffusion(t, x):
     return torch.stack([0.3 * (0.2 + torch.sin(x[..., 0])), 0.3 * x[..., 0] * x[..., 1],
                         0.1 * (1.0 + torch.cos(x[..., 2]))], dim=-1)[..., None]
-
-
-def channels_first_drift(t, x):
-    x1, x2, x3 = x.T
-    return torch.stack([0.2 * (x2 + x3) + torch.cos(x2), 0.1 * torch.cos((x1 + x3) * x2) + torch.sin(x1 * x3),
-                        x2 * x3 + torch.sin(x2) * torch.cos(x1)], dim=0).T
-
-
-def channels_first_diffusion(t, x):
-    x1, x2, x3 = x.T
-    return torch.stack([0.3 * (0.2 + torch.sin(x1)), 0.3 * x1 * x2, 0.1 * (1.0 + torch.cos(x3))], dim=0).T[..., None]
 
 
 def _scenarios():
