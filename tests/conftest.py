@@ -28,3 +28,30 @@ def ex2() -> ct.Scenario:
 def gen() -> torch.Generator:
     """A fresh CPU generator with a fixed seed (nothing seeds torch globally)."""
     return torch.Generator().manual_seed(20250)
+
+
+def _fake_compile(fail_cpp: bool = False, fail_python: bool = False):
+    """Stands in for torch.compile: returns the eager function, or one that raises like a broken toolchain."""
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("C++ compile failed: no compiler (simulated)")
+
+    def compile(fn, **opts):
+        cpp = bool(opts.get("options", {}).get("cpp_wrapper"))
+        return broken if (fail_cpp if cpp else fail_python) else fn
+
+    return compile
+
+
+@pytest.fixture
+def fake_compiler(monkeypatch):
+    """torch.compile replaced, and a fresh engine cache; returns a function to choose the failures."""
+    from cfc_torch import _engine
+
+    monkeypatch.setattr(_engine, "_CACHE", type(_engine._CACHE)())
+
+    def use(**fail):
+        monkeypatch.setattr(_engine.torch, "compile", _fake_compile(**fail))
+
+    use()
+    return use

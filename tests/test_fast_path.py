@@ -147,26 +147,10 @@ def test_recorded_trajectories_agree(scenario):
         torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-10, atol=1e-10, msg=name)
 
 
-def _fake_compile(fail_cpp: bool, fail_python: bool):
-    """Stands in for torch.compile: returns the eager function, or one that raises like a broken toolchain."""
-
-    def broken(*args, **kwargs):
-        raise RuntimeError("C++ compile failed: no compiler (simulated)")
-
-    def compile(fn, **opts):
-        cpp = bool(opts.get("options", {}).get("cpp_wrapper"))
-        return broken if (fail_cpp if cpp else fail_python) else fn
-
-    return compile
-
-
 @pytest.mark.parametrize("fail_cpp,fail_python,expect", [(True, False, "compiled"), (True, True, "eager (compile failed")])
-def test_compiler_failures_fall_back_and_say_so(scenario, monkeypatch, fail_cpp, fail_python, expect):
-    from cfc_torch import _engine
-
+def test_compiler_failures_fall_back_and_say_so(scenario, fake_compiler, fail_cpp, fail_python, expect):
     sc = C.presets.paper_example_1()  # its own object: a fresh engine cache entry
-    monkeypatch.setattr(_engine, "_CACHE", type(_engine._CACHE)())
-    monkeypatch.setattr(_engine.torch, "compile", _fake_compile(fail_cpp, fail_python))
+    fake_compiler(fail_cpp=fail_cpp, fail_python=fail_python)
     kw = dict(t_final=0.05, n_paths=3, seed=4, record_every=None)
     with torch.no_grad():
         res = C.simulate(sc, sc.paper_gains, compile=True, **kw)

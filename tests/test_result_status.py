@@ -81,33 +81,6 @@ def test_gains_whose_barrier_is_crossed_at_the_start(ex1):
 
 
 # ------------------------------------------------------------------------ the packed engines
-def _fake_compile(fail_cpp: bool = False, fail_python: bool = False):
-    """Stands in for torch.compile (see tests/test_fast_path.py): the eager function, or a broken one."""
-
-    def broken(*args, **kwargs):
-        raise RuntimeError("C++ compile failed: no compiler (simulated)")
-
-    def compile(fn, **opts):
-        cpp = bool(opts.get("options", {}).get("cpp_wrapper"))
-        return broken if (fail_cpp if cpp else fail_python) else fn
-
-    return compile
-
-
-@pytest.fixture
-def fake_compiler(monkeypatch):
-    """torch.compile replaced, and a fresh engine cache; returns a function to choose the failures."""
-    from cfc_torch import _engine
-
-    monkeypatch.setattr(_engine, "_CACHE", type(_engine._CACHE)())
-
-    def use(**fail):
-        monkeypatch.setattr(_engine.torch, "compile", _fake_compile(**fail))
-
-    use()
-    return use
-
-
 def test_status_goes_through_the_packed_engines(ex1, fake_compiler):
     """The engines carry the status row in their packed state: forward and adjoint give the eager codes."""
     sc = dataclasses.replace(ex1)  # its own object: its own engine
