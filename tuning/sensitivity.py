@@ -57,6 +57,7 @@ __all__ = [
     "METRICS",
     "SensitivityError",
     "SensitivitySettings",
+    "barrier_base",
     "format_table",
     "jackknife",
     "main",
@@ -243,11 +244,7 @@ def _population(logs: dict[str, torch.Tensor], kb: cfc_torch.BarrierBounds | Non
     gains = Gains(**{k: v.exp() for k, v in logs.items() if k != "kb"})
     if kb is None:
         return gains
-    scale = logs["kb"].exp()
-    bounds = cfc_torch.BarrierBounds(offset=scale * kb.offset.to(scale.dtype),
-                                     amplitude=scale.unsqueeze(-1) * kb.amplitude.to(scale.dtype),
-                                     omega=kb.omega, phase=kb.phase)
-    return gains.with_kb(bounds)
+    return gains.with_kb(kb.scaled(logs["kb"].exp()))
 
 
 def _shifted(base: dict[str, torch.Tensor], params: Sequence[Parameter], h: float) -> dict[str, torch.Tensor]:
