@@ -64,7 +64,8 @@ from tuning.baselines import (
 from tuning.cost import CostWeights, cost
 from tuning.io import read_json, write_json
 from tuning.settings import TunerSettings, minibatch_horizon
-from tuning.params import KB_EDGE_FRACTION, GainSpace, ParamError, barrier_limits, gentle_start, parse_tune
+from tuning.params import (KB_EDGE_FRACTION, GainSpace, ParamError, barrier_base, barrier_limits, gentle_start,
+                           parse_tune)
 from tuning.run import gains_payload, versions
 from tuning.verify import VerificationSettings, verify_population
 
@@ -174,9 +175,7 @@ def build(args: argparse.Namespace) -> Setup:
     start = scenario.paper_gains
     if args.start == "gentle":
         start = gentle_start(start, scenario.n)
-    kb_base = (cfc_torch.BarrierBounds.from_signal(scenario.kb)
-               if start.kb is None and isinstance(scenario.kb, cfc_torch.SumOfSines) else None)
-    space = GainSpace(start=start, n=scenario.n, tune=tune, kb_base=kb_base,
+    space = GainSpace(start=start, n=scenario.n, tune=tune, kb_base=barrier_base(scenario, start),
                       kb_limit=barrier_limits(scenario.n, scenario.dt, KB_EDGE_FRACTION), kb_horizon=scenario.t_final)
     patience = None if args.patience == 0 else args.patience
     lr = {} if args.lr is None else {"lr": args.lr}

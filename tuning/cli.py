@@ -49,7 +49,7 @@ from .config import Config, ConfigError, load_config, preset_scenario
 from .cost import CostWeights
 from .io import CheckpointError, remove_stale_temps, write_json
 from .optimise import TunerSettings, TuningInterrupted, minibatch_horizon
-from .params import KB_EDGE_FRACTION, GainSpace, ParamError, barrier_limits, gentle_start, parse_tune
+from .params import KB_EDGE_FRACTION, GainSpace, ParamError, barrier_base, barrier_limits, gentle_start, parse_tune
 from .settings import RiskConstraint
 from .report import comparison_table
 from .run import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_NOT_VERIFIED, EXIT_VERIFIED, RunError, TuneJob, run_job
@@ -456,10 +456,8 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
         candidates = {nominal: start, "gentle": gentle_start(start, scenario.n, c_min)}
     kb_edge = args.kb_edge if args.kb_edge is not None else (cfg.kb_edge if cfg and cfg.kb_edge is not None
                                                              else KB_EDGE_FRACTION)
-    kb_base = (cfc_torch.BarrierBounds.from_signal(scenario.kb)
-               if start.kb is None and isinstance(scenario.kb, cfc_torch.SumOfSines) else None)
     space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=cfg.box if cfg else {},
-                      kb_base=kb_base, kb_limit=barrier_limits(scenario.n, scenario.dt, kb_edge),
+                      kb_base=barrier_base(scenario, start), kb_limit=barrier_limits(scenario.n, scenario.dt, kb_edge),
                       kb_horizon=scenario.t_final)
     refs = {}
     if scenario.paper_gains is not None:

@@ -31,11 +31,11 @@ from dataclasses import dataclass, field
 
 import torch
 
-from cfc_torch import BarrierBounds, Gains, sampled_loop_limit
+from cfc_torch import BarrierBounds, Gains, Scenario, SumOfSines, sampled_loop_limit
 from cfc_torch.gains import default_zeta_m
 
-__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "KB_EDGE_FRACTION", "GainSpace", "ParamError", "barrier_limits", "gentle_start",
-           "parse_tune"]
+__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "KB_EDGE_FRACTION", "GainSpace", "ParamError", "barrier_base", "barrier_limits",
+           "gentle_start", "parse_tune"]
 
 GAIN_NAMES = ("c", "a", "gamma", "sigma", "zeta", "zeta_m", "kb")
 _CHANNEL = ("c", "a", "gamma", "sigma", "kb")
@@ -55,6 +55,16 @@ DEFAULT_BOX: dict[str, tuple[float, float]] = {
 
 #: Default fraction of the explicit-Euler edge dt·kb⁴/4 = 2 that the tuned kb may reach (SPEC §9).
 KB_EDGE_FRACTION = 0.75
+
+
+def barrier_base(scenario: Scenario, gains: Gains) -> BarrierBounds | None:
+    """A design's barrier bounds kb_i(t): the gains' own, else the scenario's when they are sines
+    (None otherwise: there is nothing to scale, and kb is not a design parameter)."""
+    if gains.kb is not None:
+        return gains.kb
+    if isinstance(scenario.kb, SumOfSines):
+        return BarrierBounds.from_signal(scenario.kb)
+    return None
 
 
 def barrier_limits(n: int, dt: float, fraction: float = KB_EDGE_FRACTION) -> tuple[float, ...]:

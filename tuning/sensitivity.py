@@ -51,6 +51,7 @@ import torch
 import cfc_torch
 from cfc_torch import Gains, Scenario, ScenarioWarning
 
+from .params import barrier_base
 from .seeds import SeedError, seed_for
 
 __all__ = [
@@ -198,16 +199,6 @@ class Parameter:
     field: str
     channel: int | None
     value: float
-
-
-def barrier_base(scenario: Scenario, gains: Gains) -> cfc_torch.BarrierBounds | None:
-    """The design's barrier bounds kb_i(t): the gains' own, else the scenario's when they are sines
-    (None otherwise: kb is then not a parameter)."""
-    if gains.kb is not None:
-        return gains.kb
-    if isinstance(scenario.kb, cfc_torch.SumOfSines):
-        return cfc_torch.BarrierBounds.from_signal(scenario.kb)
-    return None
 
 
 def parameters(gains: Gains, n: int, kb: cfc_torch.BarrierBounds | None = None) -> list[Parameter]:
