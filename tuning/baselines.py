@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import torch
@@ -176,7 +176,7 @@ class TunerBudget:
             spent += self.iteration
             if "check_passed" in record:
                 spent += self.check
-                entry = entry_of_record(record)
+                entry = CheckEntry.from_record(record)
                 if better(entry, best):
                     best = entry
                 points.append((spent, _score(best)))
@@ -188,13 +188,6 @@ def check_steps(scenario: Scenario, verification: VerificationSettings) -> int:
     t_final = scenario.t_final if verification.t_final is None else verification.t_final
     dt = scenario.dt if verification.dt is None else verification.dt
     return round(t_final / dt)
-
-
-def entry_of_record(record: dict[str, Any]) -> CheckEntry:
-    """The CheckEntry of a tuner history record that carries a check (its check_* columns)."""
-    names = {f.name for f in fields(CheckEntry)}
-    return CheckEntry.from_dict({k[len("check_"):]: v for k, v in record.items()
-                                 if k.startswith("check_") and k[len("check_"):] in names})
 
 
 def _score(entry: CheckEntry | None) -> float | None:
@@ -552,7 +545,7 @@ def run_tuner(scenario: Scenario, space: GainSpace, *, settings: TunerSettings, 
     state = result.state
     theta = state.best.theta if state.best is not None else state.theta
     checks = [{**state.start_check.to_dict(), "source": "start"}] + [
-        {**entry_of_record(r).to_dict(), "source": f"iteration {r['iteration']}"}
+        {**CheckEntry.from_record(r).to_dict(), "source": f"iteration {r['iteration']}"}
         for r in result.history if "check_passed" in r]
     return MethodRun(method="gradient", seed=settings.seed, gains=result.gains, theta=theta.detach().clone(),
                      passed_check=result.passed_check, source=result.source, spent=spent,

@@ -13,7 +13,7 @@ the lower performance score (tracking + effort) wins; among failing ones the sma
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from cfc_torch import Gains, Scenario
@@ -60,6 +60,13 @@ class CheckEntry:
     def record(self) -> dict[str, Any]:
         """The entry as flat history columns (check_passed, check_violations, ...)."""
         return {f"check_{k}": v for k, v in self.to_dict().items() if k != "first_violation_s"}
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any]) -> CheckEntry:
+        """The entry of a history record that carries a check (its check_* columns, as `record` writes them)."""
+        names = {f.name for f in fields(cls)}
+        return cls.from_dict({k[len("check_"):]: v for k, v in record.items()
+                              if k.startswith("check_") and k[len("check_"):] in names})
 
 
 def report_score(report: VerificationReport, weights: CostWeights) -> float:
