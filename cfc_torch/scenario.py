@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -118,6 +119,21 @@ class Scenario:
     @property
     def n(self) -> int:
         return self.plant.n
+
+    def with_controller(self, *, command_filter: CommandFilter | None = None,
+                        options: ControllerOptions | None = None) -> Scenario:
+        """This scenario with another command filter and/or controller options (a design variant).
+
+        With ``options.compensation = False`` the compensation signals are held at r ≡ 0, so
+        the initial r is set to 0 as well (the paper's comparison design, section V.A); every
+        other field is kept.
+        """
+        command_filter = self.command_filter if command_filter is None else command_filter
+        options = self.options if options is None else options
+        initial = self.initial
+        if not options.compensation:
+            initial = dataclasses.replace(initial, r=torch.zeros(self.n, dtype=torch.float64))
+        return dataclasses.replace(self, command_filter=command_filter, options=options, initial=initial)
 
     def _check_initial(self) -> None:
         t0 = torch.zeros(1, dtype=torch.float64)

@@ -14,8 +14,11 @@ and, to tell the two ingredients apart,
     first-order-comp    first-order filter with compensation
     levant-no-comp      Levant filter (13) with r_i ≡ 0
 
-each for the paper gains and for a second design (default: the shipped tuned gains of example 1,
-tuned for the paper's design, not for each variant), and tabulates rms_e_late, max |e|, the
+each for the paper gains, for a second design (default: the shipped tuned gains of example 1,
+tuned for the paper's design) and, where a variant has them, for gains tuned for that variant
+(`--variant-gains VARIANT=FILE`; default for example 1: the shipped designs tuned by cfc-tune on
+tuning/configs/paper_example_1_first_order.toml and ..._implicit.toml, and for levant the paper's
+design tuned with the same settings: the table "gains tuned for each variant"), and tabulates rms_e_late, max |e|, the
 mean over paths of the per-path peak |e|, violating paths with their one-sided 95 %
 Clopper-Pearson upper bound, rms u, and the paired difference of rms_e_late against the paper's
 design, with 95 % intervals over paths (t intervals on means of per-path integrals, through
@@ -49,6 +52,12 @@ from tuning.sensitivity import student_t_quantile
 
 HERE = Path(__file__).resolve().parent
 TUNED = HERE / "results" / "paper_example_1_tuned.json"
+#: gains tuned for a variant of example 1 (cfc-tune on tuning/configs/paper_example_1_<variant>.toml)
+#: (levant: the paper's design tuned with the same settings as the variants)
+VARIANT_TUNED = {"levant": HERE / "results" / "paper_example_1_levant_tuned.json",
+                 "first-order": HERE / "results" / "paper_example_1_first_order_tuned.json",
+                 "implicit": HERE / "results" / "paper_example_1_implicit_tuned.json"}
+OWN = "own"  # the label of the gains tuned for each variant (levant's: its --variant-gains, else --gains)
 SEED_INDEX = 80_000  # batches use seed_for(seed, "verify", 80_000 + j): held out, apart from verification's
 VARIANTS = {
     "levant": "second-order Levant filter + compensation (paper)",
@@ -58,12 +67,6 @@ VARIANTS = {
     "levant-no-comp": "second-order Levant filter, no compensation (r = 0)",
 }
 COLUMNS = ("int_e2_late", "int_u2", "max_abs_e", "violated", "failed", "t_failed", "t_violated", "peak_x", "peak_xi")
-
-
-def _without_compensation(sc: cfc_torch.Scenario) -> cfc_torch.Scenario:
-    """r_i ≡ 0: compensation off and r(0) = 0 (the option requires it)."""
-    return dataclasses.replace(sc, options=dataclasses.replace(sc.options, compensation=False),
-                               initial=dataclasses.replace(sc.initial, r=torch.zeros(sc.n, dtype=torch.float64)))
 
 
 #: variant -> (command filter, compensation)
@@ -78,19 +81,22 @@ def variant_scenario(base: cfc_torch.Scenario, name: str, tau: float) -> cfc_tor
     kind, compensation = SPECS[name]
     filters = {"levant": cfc_torch.LevantFilter, "implicit": cfc_torch.ImplicitLevantFilter,
                "first-order": lambda: cfc_torch.FirstOrderFilter(tau=tau)}
-    sc = dataclasses.replace(base, command_filter=filters[kind]())
-    return sc if compensation else _without_compensation(sc)
+    return base.with_controller(command_filter=filters[kind](),
+                                options=dataclasses.replace(base.options, compensation=compensation))
 
 
-def run(scenarios: dict[str, cfc_torch.Scenario], designs: list[cfc_torch.Gains], *, paths: int, batch: int,
-        seed: int, compile: bool, record_every: int | None = None, progress=None) -> tuple[dict, dict, list[int]]:
+def run(scenarios: dict[str, cfc_torch.Scenario], designs: dict[str, list[cfc_torch.Gains]], *, paths: int,
+        batch: int, seed: int, compile: bool, record_every: int | None = None,
+        progress=None) -> tuple[dict, dict, list[int]]:
     """Per-path summaries of every (variant, design) on the same noise.
 
+    designs[variant] are the D_v designs run on that variant (one population per variant).
+
     Returns:
-        {variant: {column: tensor (D, paths[, n])}} for COLUMNS, the recorded first batch
-        {variant: (t, e (T', D, M))} when record_every is given, and the noise seeds.
+        {variant: {column: tensor (D_v, paths[, n])}} for COLUMNS, the recorded first batch
+        {variant: (t, e (T', D_v, M))} when record_every is given, and the noise seeds.
     """
-    pop = cfc_torch.Gains.stack(designs, kb_default=next(iter(scenarios.values())).kb)
+    pops = {v: cfc_torch.Gains.stack(designs[v], kb_default=sc.kb) for v, sc in scenarios.items()}
     parts = {v: {c: [] for c in COLUMNS} for v in scenarios}
     traces, seeds = {}, []
     n_batches = (paths + batch - 1) // batch
@@ -100,7 +106,7 @@ def run(scenarios: dict[str, cfc_torch.Scenario], designs: list[cfc_torch.Gains]
         for v, sc in scenarios.items():
             rec = record_every if (j == 0 and record_every) else None
             with torch.no_grad():
-                res = cfc_torch.simulate(sc, pop, n_paths=m, seed=seeds[-1], record_every=rec, compile=compile)
+                res = cfc_torch.simulate(sc, pops[v], n_paths=m, seed=seeds[-1], record_every=rec, compile=compile)
             for c in COLUMNS:
                 parts[v][c].append(getattr(res, c))
             if rec:
@@ -151,19 +157,27 @@ def _median(t: torch.Tensor) -> float | None:
     return float(t.median()) if t.numel() else None
 
 
-def table_rows(data: dict, labels: list[str]) -> list[dict]:
-    """One row per (design, variant): the metrics with intervals (paths that did not fail enter the rms)."""
+def table_rows(data: dict, labels: dict[str, list[str]]) -> list[dict]:
+    """One row per (design, variant): the metrics with intervals (paths that did not fail enter the rms).
+
+    labels[variant][d] names design d of data[variant]; a label's rows are compared path by path
+    with the levant row of the same label.
+    """
     rows = []
-    for d, design in enumerate(labels):
-        ref = data["levant"]
+    for design in dict.fromkeys(lab for labs in labels.values() for lab in labs):
+        ref = data["levant"]["failed"], data["levant"]["e2_late_rate"]
+        r = labels["levant"].index(design)
         for v, cols in data.items():
+            if design not in labels[v]:
+                continue
+            d = labels[v].index(design)
             ok = ~cols["failed"][d]
             k, n = int(cols["violated"][d].sum()), cols["violated"].shape[-1]
-            both = ok & ~ref["failed"][d]
+            both = ok & ~ref[0][r]
             row = {
                 "design": design, "variant": v, "description": VARIANTS[v], "paths": n, "tracked_paths": int(ok.sum()),
                 "rms_e_late": _rms_ci(cols["e2_late_rate"][d][ok]),
-                "rms_e_late_diff_vs_levant": _paired_rms_diff(ref["e2_late_rate"][d][both], cols["e2_late_rate"][d][both]),
+                "rms_e_late_diff_vs_levant": _paired_rms_diff(ref[1][r][both], cols["e2_late_rate"][d][both]),
                 "max_abs_e": float(cols["max_abs_e"][d].max()),
                 "mean_peak_abs_e": _mean_ci(cols["max_abs_e"][d]),
                 "violations": k, "violation_fraction": k / n,
@@ -197,7 +211,8 @@ def markdown(rows: list[dict], meta: dict) -> str:
     """The tables (one per design) as markdown."""
     out = []
     for design in dict.fromkeys(r["design"] for r in rows):
-        out += [(f"**{design} gains** ({meta['paths']} paths of {meta['t_final']:g} s, the same noise in every row; "
+        title = "gains tuned for each variant" if design == OWN else f"{design} gains"
+        out += [(f"**{title}** ({meta['paths']} paths of {meta['t_final']:g} s, the same noise in every row; "
                  f"first-order τ = {meta['tau']:g} s; 95 % intervals over paths)"), "",
                 ("| design | rms_e_late | Δ rms_e_late vs paper's design | max \\|e\\| | mean peak \\|e\\| "
                  "| violating paths | 95 % upper bound | rms u | paths with \\|x_i\\| ≥ kc_i | paths with \\|ξ_i\\| ≥ kb_i "
@@ -222,6 +237,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="paper-example-1", choices=sorted(cfc_torch.presets.PRESETS))
     p.add_argument("--gains", type=Path, default=TUNED, help="the second design (a gains JSON file)")
     p.add_argument("--label", default="tuned", help="its label in the tables (default 'tuned')")
+    p.add_argument("--variant-gains", action="append", default=None, metavar="VARIANT=FILE",
+                   help="gains tuned for a variant (repeatable), run on that variant as the 'own' design (levant's "
+                        "defaults to --gains); default for paper-example-1: the shipped "
+                        + ", ".join(p.name for p in VARIANT_TUNED.values()) + "; 'none': no such design")
     p.add_argument("--tau", type=float, default=0.02, help="time constant of the first-order filter (default 0.02 s)")
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help=f"comma-separated subset of {', '.join(VARIANTS)} (default all; levant is always run)")
@@ -236,8 +255,28 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], list[cfc_torch.Gains]]:
-    """Scenarios of the three variants and the two designs; ValueError on bad input."""
+def _variant_gains(args: argparse.Namespace, names: list[str]) -> dict[str, Path]:
+    """--variant-gains as {variant: file}; ValueError on a bad entry."""
+    if args.variant_gains is None:
+        default = args.preset == "paper-example-1" and args.gains == TUNED
+        return {v: f for v, f in VARIANT_TUNED.items() if default and v in names and f.is_file()}
+    if args.variant_gains == ["none"]:
+        return {}
+    files = {}
+    for item in args.variant_gains:
+        v, sep, f = item.partition("=")
+        if not sep or v not in names:
+            raise ValueError(f"--variant-gains {item}: give VARIANT=FILE with VARIANT one of the variants run "
+                             f"({', '.join(names)}), or 'none'")
+        if not Path(f).is_file():
+            raise ValueError(f"--variant-gains {item}: {f} does not exist; give a gains JSON file tuned for {v}")
+        files[v] = Path(f)
+    return files
+
+
+def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], dict[str, list[cfc_torch.Gains]],
+                                              dict[str, list[str]]]:
+    """Scenarios of the variants, the designs run on each and their labels; ValueError on bad input."""
     if not args.gains.is_file():
         raise ValueError(f"--gains {args.gains} does not exist; give a gains JSON file (e.g. a cfc-tune gains.json)")
     if args.paths < 2:
@@ -251,25 +290,31 @@ def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], lis
     if bad:
         raise ValueError(f"--variants {args.variants}: unknown {bad}; choose from {', '.join(VARIANTS)}")
     names = [v for v in VARIANTS if v == "levant" or v in names]  # the reference of the differences
+    own_files = _variant_gains(args, names)
     base = cfc_torch.presets.PRESETS[args.preset]()
     second, _ = load_gains_file(args.gains, base.n)
+    own = {v: load_gains_file(f, base.n)[0] for v, f in own_files.items()}
     if args.horizon is not None:
         base = dataclasses.replace(base, t_final=args.horizon)
     if base.paper_gains is None:
         raise ValueError(f"--preset {args.preset} has no paper gains")
-    second.broadcast(base.n, dtype=torch.float64, device="cpu")
-    return {v: variant_scenario(base, v, args.tau) for v in names}, [base.paper_gains, second]
+    for g in (second, *own.values()):
+        g.broadcast(base.n, dtype=torch.float64, device="cpu")
+    if own:
+        own.setdefault("levant", second)
+    designs = {v: [base.paper_gains, second] + ([own[v]] if v in own else []) for v in names}
+    labels = {v: ["paper", args.label] + ([OWN] if v in own else []) for v in names}
+    return {v: variant_scenario(base, v, args.tau) for v in names}, designs, labels
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     torch.set_num_threads(1)
     try:
-        scenarios, designs = _setup(args)
+        scenarios, designs, labels = _setup(args)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    labels = ["paper", args.label]
     sc = scenarios["levant"]
     t0 = time.perf_counter()
     data, traces, seeds = run(scenarios, designs, paths=args.paths, batch=min(args.batch, args.paths), seed=args.seed,
@@ -278,7 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = table_rows(data, labels)
     meta = {"scenario": sc.name, "paths": args.paths, "t_final": sc.t_final, "dt": sc.dt, "tau": args.tau,
             "seeds": seeds, "gains_file": str(args.gains),
-            "designs": dict(zip(labels, [g.to_dict() for g in designs], strict=True)),
+            "designs": {v: dict(zip(labels[v], [g.to_dict() for g in designs[v]], strict=True)) for v in scenarios},
+            "variant_gains_files": {v: str(f) for v, f in _variant_gains(args, list(scenarios)).items()},
             "variants": {v: VARIANTS[v] for v in scenarios}, "confidence": 0.95,
             "command": " ".join(["python", "examples/filter_comparison.py",
                                  *(argv if argv is not None else sys.argv[1:])])}
@@ -293,8 +339,9 @@ def main(argv: list[str] | None = None) -> int:
         from tuning.plots import plot_comparison_errors
 
         t = traces["levant"][0]
-        errors = {f"{name} gains": {v: traces[v][1][:, d] for v in scenarios}
-                  for d, name in enumerate(labels)}
+        errors = {("gains tuned for each variant" if name == OWN else f"{name} gains"):
+                  {v: traces[v][1][:, labels[v].index(name)] for v in scenarios if name in labels[v]}
+                  for name in labels["levant"]}
         m = traces["levant"][1].shape[-1]
         plot_comparison_errors(t, errors, args.out / "comparison_e.png",
                                title=f"{sc.name}: tracking error, {m} paths of {sc.t_final:g} s, same noise "

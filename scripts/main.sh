@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 OUT=${OUT:-runs/paper-example-1}
-args=(--preset paper-example-1 --tune c,a,gamma,sigma,zeta,kb --lr 0.4 --random-search 100 --verify-paths 12000 --out "$OUT")
+args=(--preset paper-example-1 --tune c,a,gamma,sigma,zeta,kb --lr 0.4 --check-tail-level 2e-4 --frontier-checks 3 --random-search 100 --verify-paths 12000 --out "$OUT")
 args+=(--plots)
 mkdir -p "$OUT"
 stamp="$(mktemp "$OUT/.started.XXXXXX")"  # tells this run's figure from an older one

@@ -68,7 +68,7 @@ def test_example_tables_match_direct_simulation(tmp_path, capsys, ex1):
     mod = _load()
     out = tmp_path / "cmp"
     rc = mod.main(["--paths", "6", "--batch", "3", "--horizon", "0.2", "--variants", "first-order,implicit",
-                   "--no-compile", "--plot", "--out", str(out)])
+                   "--variant-gains", "none", "--no-compile", "--plot", "--out", str(out)])
     assert rc == 0
     data = json.loads((out / "comparison.json").read_text())
     md = (out / "comparison.md").read_text()
@@ -109,7 +109,34 @@ def test_example_tables_match_direct_simulation(tmp_path, capsys, ex1):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 
 
+def test_gains_tuned_for_each_variant_run_on_their_variant(tmp_path, ex1):
+    mod = _load()
+    own = ex1.paper_gains.to_dict()
+    own["c"] = [2.5, 1.7, 1.9]
+    own_file = tmp_path / "own.json"
+    own_file.write_text(json.dumps(own))
+    out = tmp_path / "cmp"
+    rc = mod.main(["--paths", "4", "--batch", "4", "--horizon", "0.2", "--variants", "first-order,implicit",
+                   "--variant-gains", f"first-order={own_file}", "--no-compile", "--out", str(out)])
+    assert rc == 0
+    data = json.loads((out / "comparison.json").read_text())
+    rows = {(r["design"], r["variant"]): r for r in data["rows"]}
+    # the own design runs on the variants that have one, and levant's own is the --gains design
+    assert {v for d, v in rows if d == mod.OWN} == {"levant", "first-order"}
+    assert data["designs"]["first-order"][mod.OWN]["c"] == [2.5, 1.7, 1.9]
+    for key in ("rms_e_late", "violations", "max_abs_e", "rms_u"):
+        assert rows[(mod.OWN, "levant")][key] == rows[("tuned", "levant")][key]
+    sc = mod.variant_scenario(dataclasses.replace(ex1, t_final=0.2), "first-order", 0.02)
+    res = ct.simulate(sc, ct.Gains.from_dict(own), n_paths=4, seed=data["seeds"][0], record_every=None)
+    assert rows[(mod.OWN, "first-order")]["rms_e_late"][0] == pytest.approx(
+        math.sqrt(float(res.int_e2_late.mean()) / res.late_duration), rel=1e-9)
+    assert rows[(mod.OWN, "first-order")]["rms_e_late"][0] != rows[("tuned", "first-order")]["rms_e_late"][0]
+    assert "**gains tuned for each variant**" in (out / "comparison.md").read_text()
+
+
 @pytest.mark.parametrize("args, fragment", [
+    (["--variant-gains", "levantine=x.json"], "--variant-gains levantine=x.json: give VARIANT=FILE"),
+    (["--variant-gains", "implicit=missing.json"], "missing.json does not exist"),
     (["--tau", "0"], "--tau 0"),
     (["--gains", "missing.json"], "missing.json does not exist"),
     (["--paths", "1"], "--paths 1"),

@@ -49,3 +49,28 @@ def test_example_2_with_kb_table_is_the_shipped_run():
     assert not data["verified"] and data["selected"] in text[head:head + 200]
     assert data["command"].startswith("cfc-tune --config tuning/configs/paper_example_2_amended.toml --tune "
                                       "c,a,gamma,sigma,zeta,kb --random-search 100 --out runs/ex2-kb")
+
+
+def test_refined_design_is_the_one_its_verifications_ran_and_the_doc_quotes():
+    import torch
+
+    from tuning.cli import load_gains_file
+
+    data = json.loads((ROOT / "examples" / "results" / "paper_example_1_refined.json").read_text())
+    gains, _ = load_gains_file(ROOT / "examples" / "results" / "paper_example_1_refined.json", 3)
+    assert float(gains.c[0]) == 2.2 and float(gains.kb.offset[0]) == pytest.approx(0.7 * 1.2525210900168298)
+    peak_kb2 = float(gains.kb.offset[1] + gains.kb.amplitude[1].sum())
+    assert peak_kb2 < 8.801117367933934  # under the sampled loop's cap of the tuner (kb_edge 0.75)
+    text = re.sub(r"\s+", " ", (ROOT / "docs" / "reproducing.md").read_text(encoding="utf-8"))
+    seeds = []
+    for rep in data["verifications"]:
+        assert rep["verified"] and rep["paths"] == 12000 and rep["t_final"] == 30.0 and rep["dtype"] == "float64"
+        assert rep["command"].startswith("cfc-verify examples/results/paper_example_1_refined.json --preset "
+                                         "paper-example-1 --paths 12000 --seed ")
+        seeds.append(int(rep["command"].rsplit(" ", 1)[1]))
+        bound = f"{rep['upper']:.1e}".replace("e-0", "e-")
+        assert (f"{rep['violations']} violating (bound {bound}, run seed {seeds[-1]})" in text
+                or f"{rep['violations']} ({bound}, seed {seeds[-1]})" in text)
+        assert f"rms_e_late {rep['metrics']['rms_e_late']:.4f} on two independent" in text
+    assert len(set(seeds)) == 2 and 0 not in seeds  # held out from the tuner's run seed
+    assert torch.isfinite(gains.c).all()

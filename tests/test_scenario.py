@@ -195,3 +195,12 @@ def test_plant_needs_callables():
 def test_scenario_is_frozen(ex1):
     with pytest.raises(dataclasses.FrozenInstanceError):
         ex1.dt = 1e-4
+
+
+def test_with_controller_sets_r0_to_zero_only_without_compensation(ex1):
+    off = ex1.with_controller(options=ct.ControllerOptions(compensation=False))
+    assert off.initial.r.tolist() == [0.0] * 3 and off.options.compensation is False
+    assert off.initial.x.tolist() == ex1.initial.x.tolist() and off.command_filter == ex1.command_filter
+    fo = ex1.with_controller(command_filter=ct.FirstOrderFilter(tau=0.05))
+    assert fo.initial.r.tolist() == ex1.initial.r.tolist() and fo.command_filter.tau == 0.05
+    assert fo.options == ex1.options

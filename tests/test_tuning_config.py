@@ -216,3 +216,49 @@ def test_values_of_the_wrong_type_are_named(tmp_path, body, match):
 def test_zero_turns_patience_and_the_tail_rule_off(tmp_path):
     cfg = load_config(_write(tmp_path, "[tune]\npatience = 0\ncheck_tail_level = 0\n"))
     assert cfg.tuner == {"patience": None, "check_tail_level": None}
+
+
+def test_shipped_variant_configs_are_the_comparison_variants():
+    """The per-variant tuning configs build exactly the scenarios the filter comparison runs."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fc", ROOT / "examples" / "filter_comparison.py")
+    fc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fc)
+    base = cfc_torch.presets.paper_example_1()
+    for variant, file in (("first-order", "paper_example_1_first_order.toml"),
+                          ("implicit", "paper_example_1_implicit.toml")):
+        sc = load_config(ROOT / "tuning" / "configs" / file).scenario
+        ref = fc.variant_scenario(base, variant, 0.02)
+        assert sc.command_filter == ref.command_filter and sc.options == ref.options
+        assert torch.equal(sc.initial.r, ref.initial.r)
+        a = cfc_torch.simulate(sc, base.paper_gains, t_final=0.05, n_paths=2, seed=3, record_every=None)
+        b = cfc_torch.simulate(ref, base.paper_gains, t_final=0.05, n_paths=2, seed=3, record_every=None)
+        assert torch.equal(a.int_e2, b.int_e2)
+    fo = load_config(ROOT / "tuning" / "configs" / "paper_example_1_first_order.toml").scenario
+    assert fo.options.compensation is False and fo.initial.r.tolist() == [0.0] * 3  # r ≡ 0 needs r(0) = 0
+    assert fo.name == "paper-example-1-first-order"
+
+
+def test_preset_variant_keeps_the_other_options(tmp_path):
+    cfg = load_config(_write(tmp_path, """
+        [scenario]
+        preset = "paper-example-1"
+        [scenario.options]
+        m_hat = 2.0
+        """))
+    sc = cfg.scenario
+    assert sc.options.m_hat == 2.0 and sc.options.compensation is True
+    assert sc.initial.r.tolist() == [0.1] * 3 and isinstance(sc.command_filter, cfc_torch.LevantFilter)
+
+
+@pytest.mark.parametrize("body,match", [
+    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\ncompensation = 'off'\n",
+     r"\[scenario.options\].compensation = 'off'"),
+    ("[scenario]\npreset = 'paper-example-1'\nfilter_tau = 0.05\n", r"filter_tau = 0.05.*first-order"),
+    ("[scenario]\npreset = 'paper-example-1'\nfilter = 'second-order'\n", r"filter = 'second-order'.*choose one of"),
+    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\nm_hat = -1.0\n", r"m_hat = -1.0"),
+])
+def test_preset_variant_errors(tmp_path, body, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(_write(tmp_path, body))

@@ -242,3 +242,77 @@ def test_risk_constraint_is_validated():
     assert TunerSettings(risk={"beta": 0.8}).risk == RiskConstraint(beta=0.8)
     with pytest.raises(ValueError, match="target"):
         RiskConstraint(target=0.1)  # below target_floor
+
+
+def test_frontier_bisection_between_the_passing_and_the_failed_iterate(ex1):
+    # The start passes, the one huge step fails: the bracket is [start, iteration 1], and three
+    # checks bisect it in θ, each midpoint moving the end its check says.
+    space = GainSpace(start=SAFE, n=3, tune="c")
+    s = _settings(iterations=1, horizon=1.0, check_every=1, check_paths=8, lr=3.0, zeroth_order=(), grad_clip=None,
+                  frontier_checks=3)
+    vs = VerificationSettings(t_final=1.0, batch=8)
+    saved = []
+    res = tune(ex1, space, settings=s, verification=vs, checkpoint=lambda st: saved.append(st))
+    st = res.state
+    assert res.start_passed_check and not res.history[0]["check_passed"]
+    assert st.frontier["safe"] == "start" and st.frontier["unsafe"] == "iteration 1"
+    theta_p, theta_f = space.to_theta(), st.failed[0]["theta"]
+    assert torch.equal(st.frontier["theta_unsafe"], theta_f)
+    lo, hi = 0.0, 1.0
+    for rec in res.frontier:
+        kappa = 0.5 * (lo + hi)
+        assert rec["kappa"] == kappa
+        assert rec["c_1"] == pytest.approx(space.describe(theta_p + kappa * (theta_f - theta_p))["c_1"], rel=1e-12)
+        lo, hi = (kappa, hi) if rec["check_passed"] else (lo, kappa)
+    assert len(res.frontier) == 3 and (st.frontier["lo"], st.frontier["hi"]) == (lo, hi)
+    passing = [r for r in res.frontier if r["check_passed"]]
+    assert any(not r["check_passed"] for r in res.frontier) or lo == 0.875
+    if passing and min(r["check_score"] for r in passing) < st.start_check.score:
+        best = min(passing, key=lambda r: r["check_score"])
+        assert res.source.startswith(f"frontier check {best['check']}: κ = {best['kappa']:g} from start")
+        assert float(res.gains.c[0]) == pytest.approx(best["c_1"], rel=1e-12)
+    else:
+        assert res.source == "start"
+    # resumed after the first frontier check: the same bisection and the same result
+    first = next(d for d in saved if d["frontier"] is not None and d["frontier"].get("done") == 1)
+    again = tune(ex1, space, settings=s, verification=vs, resume=first)
+    assert [(r["kappa"], r["check_passed"]) for r in again.frontier] == [(r["kappa"], r["check_passed"])
+                                                                        for r in res.frontier]
+    assert again.source == res.source and torch.equal(again.state.best.theta, st.best.theta)
+
+
+def test_no_frontier_bisection_without_a_bracket(ex1):
+    # every check passes (tiny steps): nothing failed, so there is no unsafe end to bisect towards
+    space = GainSpace(start=SAFE, n=3, tune="c")
+    s = _settings(iterations=1, horizon=0.5, check_every=1, check_paths=4, lr=1e-3, zeroth_order=(), frontier_checks=2)
+    res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.5, batch=4))
+    assert res.history[0]["check_passed"]
+    assert res.state.frontier == {"skipped": "no failed iterate tracks better than the best passing one"}
+    assert res.frontier == []
+    with pytest.raises(ValueError, match="frontier_checks = -1"):
+        TunerSettings(frontier_checks=-1)
+
+
+def test_a_non_finite_gradient_skips_the_step_and_says_what_to_do(ex1, monkeypatch):
+    import warnings
+
+    import tuning.optimise as opt
+
+    real = opt.minibatch_gradient
+
+    def nan_for_c(*args, **kw):
+        mg = real(*args, **kw)
+        return dataclasses.replace(mg, grad=torch.where(torch.arange(mg.grad.numel()) < 3, torch.nan, mg.grad))
+
+    monkeypatch.setattr(opt, "minibatch_gradient", nan_for_c)
+    space = GainSpace(start=SAFE, n=3, tune="c,zeta")
+    s = _settings(iterations=2, horizon=0.1, check_every=0, check_paths=4, zeroth_order=("zeta", "zeta_m"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.1, batch=4))
+    ours = [w for w in caught if issubclass(w.category, opt.TuningWarning)]
+    assert len(ours) == 1  # once per run, not once per skipped step
+    msg = str(ours[0].message)
+    assert "iteration 1: the minibatch gradient of c is not finite" in msg and "--zeroth-order zeta,zeta_m,c" in msg
+    assert [h["step_skipped"] for h in res.history] == [True, True]
+    assert torch.equal(res.state.theta, space.to_theta())

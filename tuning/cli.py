@@ -335,6 +335,9 @@ def _tune_parser() -> argparse.ArgumentParser:
     g.add_argument("--check-paths", type=int, help="paths of the check batch (default 3000)")
     g.add_argument("--check-tail-level", type=float,
                    help="a check passes when the estimated violation probability is <= this (default 1e-4; 0: off, then no check path may violate)")
+    g.add_argument("--frontier-checks", type=int,
+                   help="after the loop, bisect from the best passing iterate towards the best-tracking failed one "
+                        "with N checks (default 0: off; TunerSettings.frontier_checks)")
     g.add_argument("--patience", type=int, help="early stop after N iterations without improvement (0: never)")
     g.add_argument("--zeroth-order", help="gains whose gradient comes from CRN central differences instead of "
                    "autodiff, comma-separated, or 'none' (default: zeta,zeta_m)")
@@ -362,7 +365,7 @@ _TUNER_FLAGS = {"iterations": "--iterations", "paths": "--paths", "horizon": "--
                 "lr": "--lr", "grad_clip": "--grad-clip", "grad_checkpoint": "--grad-checkpoint",
                 "check_every": "--check-every", "check_paths": "--check-paths",
                 "check_tail_level": "--check-tail-level", "seed": "--seed", "fd_step": "--fd-step",
-                "zeroth_order": "--zeroth-order"}
+                "zeroth_order": "--zeroth-order", "frontier_checks": "--frontier-checks"}
 _VERIFY_FLAGS = {"paths": "--verify-paths", "batch": "--verify-batch", "level": "--level",
                  "confidence": "--confidence", "seed": "--seed"}
 
@@ -375,6 +378,7 @@ def _tuner_settings(args: argparse.Namespace, cfgt: dict[str, Any], seed: int, c
         "grad_clip": args.grad_clip, "grad_checkpoint": args.grad_checkpoint, "check_every": args.check_every,
         "check_paths": args.check_paths, "seed": seed, "check_tail_level": args.check_tail_level or None,
         "allow_infeasible": True if args.allow_infeasible else None, "compile": compile_, "fd_step": args.fd_step,
+        "frontier_checks": args.frontier_checks,
         "zeroth_order": None if args.zeroth_order is None else tuple(
             n.strip() for n in args.zeroth_order.split(",") if n.strip() and n.strip() != "none"),
     }

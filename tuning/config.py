@@ -8,7 +8,11 @@ read, before anything runs; errors name the file, the key, the value and a fix.
     [scenario]                     # either a preset ...
     preset = "paper-example-2"
     preset_options = { kc3_offset = 4.5 }   # keyword arguments of the preset function
-    t_final = 30.0                 # optional overrides: t_final, dt, name, allow_infeasible
+    t_final = 30.0                 # optional overrides: t_final, dt, name, allow_infeasible,
+    filter = "first-order"         # the command filter (as below) and [scenario.options]: a design
+    filter_tau = 0.02              # variant of the preset (compensation = false also sets r(0) = 0)
+    [scenario.options]
+    compensation = false
 
     [scenario]                     # ... or a custom scenario
     name = "my-plant"
@@ -40,7 +44,8 @@ read, before anything runs; errors name the file, the key, the value and a fix.
     x = [0.0, 0.0]
     theta = [0.1, 0.1]
     r = [0.0, 0.0]
-    [scenario.options]             # kb_rate_sign (+1 derived, -1 printed), m_hat
+    [scenario.options]             # kb_rate_sign (+1 derived, -1 printed), m_hat, compensation (true:
+                                   # the r_i of (26), (40), (54); false: r ≡ 0, initial r must be 0)
     m_hat = 1.0
 
     [start]                        # start gains (default: the scenario's paper gains)
@@ -380,9 +385,14 @@ def _filter(where: str, table: dict[str, Any]) -> CommandFilter:
     return filters[filt]()
 
 
-def _options(where: str, table: Any) -> ControllerOptions:
-    opts = _check_keys(where, table, "scenario.options", {"kb_rate_sign", "m_hat"})
-    return ControllerOptions(**{k: _number(where, f"[scenario.options].{k}", v) for k, v in opts.items()})
+def _options(where: str, table: Any, base: ControllerOptions | None = None) -> ControllerOptions:
+    """[scenario.options] over ``base`` (default: ControllerOptions()): kb_rate_sign, m_hat, compensation."""
+    opts = _check_keys(where, table, "scenario.options", {"kb_rate_sign", "m_hat", "compensation"})
+    kw = {k: (_bool if k == "compensation" else _number)(where, f"[scenario.options].{k}", v) for k, v in opts.items()}
+    try:
+        return dataclasses.replace(base or ControllerOptions(), **kw)
+    except cfc_torch.CFCError as exc:
+        raise ConfigError(f"{where}: [scenario.options]: {exc}") from exc
 
 
 def _custom_scenario(where: str, table: dict[str, Any], base: Path) -> Scenario:
@@ -421,13 +431,16 @@ def _scenario(where: str, table: Any, base: Path) -> Scenario:
     table = _table(where, table, "scenario")
     if "preset" not in table:
         return _custom_scenario(where, table, base)
-    _check_keys(where, table, "scenario", {"preset", "preset_options"} | set(_OVERRIDES))
+    _check_keys(where, table, "scenario", {"preset", "preset_options", "filter", "filter_tau", "options"} | set(_OVERRIDES))
     opts = table.get("preset_options", {})
     if not isinstance(opts, dict):
         raise _err(where, "[scenario].preset_options", opts, "give a table, e.g. { kc3_offset = 4.5 }")
     sc = preset_scenario(table["preset"], opts, where=where, key="[scenario].preset")
     kw = _overrides(where, table)
     try:
+        if {"filter", "filter_tau", "options"} & set(table):  # a design variant of the preset
+            sc = sc.with_controller(command_filter=_filter(where, table) if "filter" in table or "filter_tau" in table
+                                    else None, options=_options(where, table.get("options", {}), sc.options))
         return dataclasses.replace(sc, **kw) if kw else sc
     except cfc_torch.CFCError as exc:
         raise ConfigError(f"{where}: [scenario]: {exc}") from exc

@@ -9,6 +9,7 @@
             to the best passing one with a smaller step (TunerSettings.backtrack)
         stop early when the smoothed loss stalls
     check the last iterate
+    bisect from the best passing iterate towards the best-tracking failed one (frontier_checks)
 
 Safety terms: with the margin-penalty objective (the default) a failed check lowers the onset
 q0 of the cost's margin terms and grows their weights (TunerSettings.margin_step,
@@ -28,6 +29,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -62,6 +64,7 @@ __all__ = [
     "TunerSettings",
     "TunerState",
     "TuningInterrupted",
+    "TuningWarning",
     "better",
     "check_candidates",
     "check_entries",
@@ -74,7 +77,11 @@ __all__ = [
     "tune",
 ]
 
-STATE_FORMAT = 2
+STATE_FORMAT = 3
+
+
+class TuningWarning(UserWarning):
+    """Something in the tuning loop the user should know about (e.g. skipped non-finite steps)."""
 
 
 class TuningInterrupted(Exception):
@@ -115,6 +122,9 @@ class TunerState:
         risk: the risk constraint's target, multiplier and penalty (None without a constraint).
         lr_scale: times the scheduled learning rate (backtracking shrinks it).
         ema, ema_best, stale: early stopping on the smoothed loss.   stopped: why the loop ended.
+        failed: the failed checked iterates, {"iteration", "theta", "entry"} each (the frontier's far end).
+        frontier: the bisection's bracket after the loop (`_Loop.frontier_bracket`; None before it).
+        frontier_log: one record per frontier check.
         settings, weights, tune: what the state was made with (a resume must match).
         wall_s: seconds spent so far, across resumes.
     """
@@ -136,6 +146,9 @@ class TunerState:
     ema_best: float | None = None
     stale: int = 0
     stopped: str | None = None
+    failed: list[dict[str, Any]] = field(default_factory=list)
+    frontier: dict[str, Any] | None = None
+    frontier_log: list[dict[str, Any]] = field(default_factory=list)
     wall_s: float = 0.0
 
     @classmethod
@@ -185,6 +198,7 @@ class TuneResult:
         passed_check: whether it passed its check.
         start_passed_check: whether the start gains passed the check.
         history: one dict per iteration.
+        frontier: one dict per frontier check (TunerSettings.frontier_checks).
         state: the loop state at the end.
         stopped: why the loop ended.
     """
@@ -196,6 +210,7 @@ class TuneResult:
     history: list[dict[str, Any]]
     state: TunerState
     stopped: str
+    frontier: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _make_optimizer(settings: TunerSettings, theta: torch.Tensor,
@@ -225,14 +240,47 @@ class _Loop:
         return check_entries(self.scenario, [self.space.to_gains(theta.detach())], settings=self.settings,
                              weights=self.weights, verification=self.verification)[0]
 
-    def keep_if_better(self, entry: CheckEntry, iteration: int, source: str) -> bool:
-        """Keep the current θ as the best if its check is better; True if it was kept."""
+    def keep_if_better(self, entry: CheckEntry, iteration: int, source: str, theta: torch.Tensor | None = None) -> bool:
+        """Keep θ (default: the current one) as the best if its check is better; True if it was kept."""
         best = self.state.best
         if not better(entry, None if best is None else best.entry):
             return False
-        self.state.best = BestIterate(theta=self.theta.detach().clone(), iteration=iteration, source=source,
-                                      entry=entry)
+        theta = self.theta if theta is None else theta
+        self.state.best = BestIterate(theta=theta.detach().clone(), iteration=iteration, source=source, entry=entry)
         return True
+
+    def remember_failed(self, entry: CheckEntry, iteration: int) -> None:
+        if not entry.passed:
+            self.state.failed.append({"iteration": iteration, "theta": self.theta.detach().clone(),
+                                      "entry": entry.to_dict()})
+
+    # ------------------------------------------------------------------ frontier bisection
+    def frontier_bracket(self) -> dict[str, Any]:
+        """The segment from the best passing iterate to the failed one that tracks best (lowest
+        check score below the passing one's); {"skipped": why} when there is none."""
+        best = self.state.best
+        if best is None or not best.entry.passed:
+            return {"skipped": "no iterate passed its check"}
+        far = [f for f in self.state.failed if CheckEntry.from_dict(f["entry"]).score < best.entry.score]
+        if not far:
+            return {"skipped": "no failed iterate tracks better than the best passing one"}
+        f = min(far, key=lambda f: CheckEntry.from_dict(f["entry"]).score)
+        return {"theta_safe": best.theta.clone(), "theta_unsafe": f["theta"].clone(), "safe": best.source,
+                "unsafe": f"iteration {f['iteration']}", "lo": 0.0, "hi": 1.0, "done": 0}
+
+    def frontier_step(self) -> None:
+        """Check the bracket's midpoint θ_p + κ(θ_f − θ_p); a pass moves the safe end there (and
+        keeps it if better), a failure the unsafe end."""
+        st, b = self.state, self.state.frontier
+        kappa = 0.5 * (b["lo"] + b["hi"])
+        theta = b["theta_safe"] + kappa * (b["theta_unsafe"] - b["theta_safe"])
+        entry = self.check(theta)
+        b["done"] += 1
+        source = f"frontier check {b['done']}: κ = {kappa:g} from {b['safe']} towards {b['unsafe']}"
+        kept = self.keep_if_better(entry, st.iteration, source, theta=theta) if entry.passed else False
+        b["lo" if entry.passed else "hi"] = kappa
+        st.frontier_log.append({"check": b["done"], "kappa": kappa, "from": b["safe"], "towards": b["unsafe"],
+                                "kept": kept, **entry.record(), **self.space.describe(theta)})
 
     def iteration_weights(self) -> CostWeights:
         st, w = self.state, self.weights
@@ -257,6 +305,14 @@ class _Loop:
         mg = minibatch_gradient(self.scenario, self.space, self.theta, batch, weights=w_it, fd_index=fd_index,
                                 fd_step=s.fd_step, risk=s.risk, risk_state=st.risk)
         finite = bool(torch.isfinite(mg.grad).all())
+        if not finite and not any(r.get("step_skipped") for r in st.history):
+            bad = [name for name, sl in self.space.layout() if not bool(torch.isfinite(mg.grad[sl]).all())]
+            warnings.warn(f"iteration {it + 1}: the minibatch gradient of {', '.join(bad)} is not finite, so the step "
+                          "is skipped (and every such step after it: see step_skipped in the history). When no step "
+                          "goes through, the loop's pathwise gradients explode (e.g. through the implicit filter): "
+                          f"estimate those gains by central differences, TunerSettings.zeroth_order / "
+                          f"--zeroth-order {','.join(dict.fromkeys((*s.zeroth_order, *bad)))}",
+                          TuningWarning, stacklevel=2)
         self.opt.zero_grad(set_to_none=True)
         if finite:  # never step on a non-finite gradient; the record says so
             self.theta.grad = mg.grad.to(self.theta.dtype)
@@ -400,6 +456,7 @@ def tune(
                 entry = loop.check(loop.theta)
                 record.update(entry.record())
                 kept = loop.keep_if_better(entry, it + 1, f"iteration {it + 1}")
+                loop.remember_failed(entry, it + 1)
                 loop.adapt_after_check(entry, record, best_now=kept)
             record["wall_s"] = time.perf_counter() - t_it
             loop.track_progress(record)
@@ -412,7 +469,14 @@ def tune(
             entry = loop.check(loop.theta)
             state.history[-1].update(entry.record())
             loop.keep_if_better(entry, state.iteration, f"iteration {state.iteration}")
+            loop.remember_failed(entry, state.iteration)
         save()
+        if s.frontier_checks and state.frontier is None:
+            state.frontier = loop.frontier_bracket()
+            save()
+        while state.frontier is not None and "skipped" not in state.frontier and state.frontier["done"] < s.frontier_checks:
+            loop.frontier_step()
+            save()
     except KeyboardInterrupt:
         raise TuningInterrupted(state.iteration, None) from None
 
@@ -420,4 +484,4 @@ def tune(
     loop.snapshot()
     return TuneResult(gains=space.to_gains(best.theta.detach()), source=best.source, passed_check=best.entry.passed,
                       start_passed_check=state.start_check.passed, history=state.history, state=state,
-                      stopped=state.stopped)
+                      stopped=state.stopped, frontier=state.frontier_log)

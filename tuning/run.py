@@ -343,6 +343,7 @@ def _payload(job: TuneJob, space: GainSpace, result: TuneResult, outcome: FinalO
                    "kb_limit": None if job.space.kb_limit is None else list(job.space.kb_limit),
                    "stopped": result.stopped, "iterations_run": result.state.iteration,
                    "selected_before_verification": result.source, "passed_check": result.passed_check,
+                   "frontier": result.frontier,
                    "budget_path_steps": result.state.iteration * job.settings.paths * round(mb_horizon / mb_dt),
                    "wall_s": result.state.wall_s},
         "verification_settings": dataclasses.asdict(job.verification),

@@ -151,6 +151,15 @@ class TunerSettings:
             cost keeps pulling c_1 up (2.07 ... 2.52) for 20 iterations with 3-11 violating check
             paths each, while the penalty weights grow 64-fold: those checks are spent away
             from the frontier.
+        frontier_checks: after the loop, bisect towards the safety frontier with this many
+            checks (0: off). The segment runs from the best passing iterate θ_p to the failed
+            checked iterate with the lowest performance score below θ_p's, θ_f; each check of
+            θ_p + κ(θ_f − θ_p) at the midpoint κ of the bracket keeps the point if it passes and
+            moves the bracket's safe end there, else moves the unsafe end. The loop's checks
+            bracket the frontier (an iterate passes, a later one fails), but a failed check sends
+            the loop back to the passing end, so without this the result sits at the bracket's
+            safe end; three checks put it within 1/8 of the segment from the frontier, at the
+            cost of three checks and none of the minibatch budget.
         risk: None (default): the cost's margin terms carry safety (tuning.cost, with the
             margin adaptation above). A RiskConstraint: minimise tracking and effort subject to a
             smooth tail constraint on the per-path worst constraint ratio, by an augmented
@@ -184,6 +193,7 @@ class TunerSettings:
     penalty_growth: float = 2.0
     penalty_cap: float = 64.0
     backtrack: float | None = 0.5
+    frontier_checks: int = 0
     risk: RiskConstraint | None = None
 
     def __post_init__(self) -> None:
@@ -237,6 +247,10 @@ class TunerSettings:
             raise ValueError(f"TunerSettings.fd_step = {self.fd_step!r}; give a step in θ (log-gain) units in (0, 1)")
         if self.patience is not None:
             pos_int("patience")
+        if not (isinstance(self.frontier_checks, int) and not isinstance(self.frontier_checks, bool)
+                and 0 <= self.frontier_checks <= 20):
+            raise ValueError(f"TunerSettings.frontier_checks = {self.frontier_checks!r}; give a number of checks "
+                             "in 0..20 (0: no frontier bisection), e.g. 3")
         if self.backtrack is not None and not (0.0 < self.backtrack <= 1.0):
             raise ValueError(f"TunerSettings.backtrack = {self.backtrack!r}; give a learning-rate factor in (0, 1], "
                              "e.g. 0.5, or None to keep going from a failed iterate")
