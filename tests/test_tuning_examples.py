@@ -58,7 +58,8 @@ def test_shipped_gain_files_load():
 
     paper = cfc_torch.Gains.from_json((ROOT / "examples" / "results" / "paper_gains_example_1.json").read_text())
     assert paper.c.tolist() == [5.7] * 3 and float(paper.zeta) == 20.0
-    for name in ("paper_example_1_tuned.json", "paper_example_2_amended_tuned.json"):
+    for name in ("paper_example_1_tuned.json", "paper_example_2_amended_tuned.json", "paper_example_1_levant_tuned.json",
+                 "paper_example_1_first_order_tuned.json", "paper_example_1_implicit_tuned.json"):
         path = ROOT / "examples" / "results" / name
         data = json.loads(path.read_text())
         assert {"scenario", "gains", "verification", "history", "command", "seeds", "versions"} <= set(data)
