@@ -275,8 +275,9 @@ def _variant_gains(args: argparse.Namespace, names: list[str]) -> dict[str, Path
 
 
 def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], dict[str, list[cfc_torch.Gains]],
-                                              dict[str, list[str]]]:
-    """Scenarios of the variants, the designs run on each and their labels; ValueError on bad input."""
+                                              dict[str, list[str]], dict[str, Path]]:
+    """Scenarios of the variants, the designs run on each, their labels and the --variant-gains
+    files; ValueError on bad input."""
     if not args.gains.is_file():
         raise ValueError(f"--gains {args.gains} does not exist; give a gains JSON file (e.g. a cfc-tune gains.json)")
     if args.paths < 2:
@@ -304,14 +305,14 @@ def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], dic
         own.setdefault("levant", second)
     designs = {v: [base.paper_gains, second] + ([own[v]] if v in own else []) for v in names}
     labels = {v: ["paper", args.label] + ([OWN] if v in own else []) for v in names}
-    return {v: variant_scenario(base, v, args.tau) for v in names}, designs, labels
+    return {v: variant_scenario(base, v, args.tau) for v in names}, designs, labels, own_files
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     torch.set_num_threads(1)
     try:
-        scenarios, designs, labels = _setup(args)
+        scenarios, designs, labels, own_files = _setup(args)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -324,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"scenario": sc.name, "paths": args.paths, "t_final": sc.t_final, "dt": sc.dt, "tau": args.tau,
             "seeds": seeds, "gains_file": str(args.gains),
             "designs": {v: dict(zip(labels[v], [g.to_dict() for g in designs[v]], strict=True)) for v in scenarios},
-            "variant_gains_files": {v: str(f) for v, f in _variant_gains(args, list(scenarios)).items()},
+            "variant_gains_files": {v: str(f) for v, f in own_files.items()},
             "variants": {v: VARIANTS[v] for v in scenarios}, "confidence": 0.95,
             "command": " ".join(["python", "examples/filter_comparison.py",
                                  *(argv if argv is not None else sys.argv[1:])])}

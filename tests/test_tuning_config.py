@@ -105,6 +105,11 @@ def test_dotted_module_path_and_several_sines(tmp_path):
     ("[box]\nkappa = [1, 2]\n", "unknown gain"),
     ("[baseline]\nrandom_search = -1\n", "random_search = -1"),
     ("[start]\nc = 5.7\n", "lacks"),
+    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\ncompensation = 'off'\n",
+     r"\[scenario.options\].compensation = 'off'"),
+    ("[scenario]\npreset = 'paper-example-1'\nfilter_tau = 0.05\n", r"filter_tau = 0.05.*first-order"),
+    ("[scenario]\npreset = 'paper-example-1'\nfilter = 'second-order'\n", r"filter = 'second-order'.*choose one of"),
+    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\nm_hat = -1.0\n", r"m_hat = -1.0"),
 ])
 def test_errors_name_the_key(tmp_path, body, match):
     with pytest.raises(ConfigError, match=match):
@@ -250,15 +255,3 @@ def test_preset_variant_keeps_the_other_options(tmp_path):
     sc = cfg.scenario
     assert sc.options.m_hat == 2.0 and sc.options.compensation is True
     assert sc.initial.r.tolist() == [0.1] * 3 and isinstance(sc.command_filter, cfc_torch.LevantFilter)
-
-
-@pytest.mark.parametrize("body,match", [
-    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\ncompensation = 'off'\n",
-     r"\[scenario.options\].compensation = 'off'"),
-    ("[scenario]\npreset = 'paper-example-1'\nfilter_tau = 0.05\n", r"filter_tau = 0.05.*first-order"),
-    ("[scenario]\npreset = 'paper-example-1'\nfilter = 'second-order'\n", r"filter = 'second-order'.*choose one of"),
-    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\nm_hat = -1.0\n", r"m_hat = -1.0"),
-])
-def test_preset_variant_errors(tmp_path, body, match):
-    with pytest.raises(ConfigError, match=match):
-        load_config(_write(tmp_path, body))

@@ -261,10 +261,11 @@ class _Loop:
         best = self.state.best
         if best is None or not best.entry.passed:
             return {"skipped": "no iterate passed its check"}
-        far = [f for f in self.state.failed if CheckEntry.from_dict(f["entry"]).score < best.entry.score]
+        far = [(CheckEntry.from_dict(f["entry"]).score, i) for i, f in enumerate(self.state.failed)]
+        far = [(score, i) for score, i in far if score < best.entry.score]
         if not far:
             return {"skipped": "no failed iterate tracks better than the best passing one"}
-        f = min(far, key=lambda f: CheckEntry.from_dict(f["entry"]).score)
+        f = self.state.failed[min(far)[1]]
         return {"theta_safe": best.theta.clone(), "theta_unsafe": f["theta"].clone(), "safe": best.source,
                 "unsafe": f"iteration {f['iteration']}", "lo": 0.0, "hi": 1.0, "done": 0}
 
@@ -277,7 +278,7 @@ class _Loop:
         entry = self.check(theta)
         b["done"] += 1
         source = f"frontier check {b['done']}: κ = {kappa:g} from {b['safe']} towards {b['unsafe']}"
-        kept = self.keep_if_better(entry, st.iteration, source, theta=theta) if entry.passed else False
+        kept = self.keep_if_better(entry, st.iteration, source, theta=theta)  # a failed check never beats the passing end
         b["lo" if entry.passed else "hi"] = kappa
         st.frontier_log.append({"check": b["done"], "kappa": kappa, "from": b["safe"], "towards": b["unsafe"],
                                 "kept": kept, **entry.record(), **self.space.describe(theta)})
