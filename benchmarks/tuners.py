@@ -65,7 +65,7 @@ from tuning.cost import CostWeights, cost
 from tuning.io import read_json, write_json
 from tuning.settings import TunerSettings, minibatch_horizon
 from tuning.params import (KB_EDGE_FRACTION, GainSpace, ParamError, barrier_base, barrier_limits, gentle_start,
-                           parse_tune)
+                           parse_box, parse_tune)
 from tuning.run import gains_payload, versions
 from tuning.verify import VerificationSettings, verify_population
 
@@ -113,6 +113,13 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--check-paths", type=int, default=3000, help="paths of the check batch (default 3000)")
     g.add_argument("--check-every", type=int, default=5, help="check every N iterations / generations (default 5)")
     g.add_argument("--patience", type=int, default=20, help="the tuner's early stop (0: never; default 20)")
+    g.add_argument("--check-tail-level", type=float, default=None,
+                   help="the check rule's largest estimated violation probability, for every method "
+                        "(default: TunerSettings', 1e-4)")
+    g.add_argument("--frontier-checks", type=int, default=0,
+                   help="the tuner's bisection checks after its loop, counted in its budget (default 0)")
+    g.add_argument("--box", action="append", metavar="NAME=LO,HI",
+                   help="search box of a gain minus its floor for every method, e.g. --box kb=0.1,4; repeatable")
     g.add_argument("--budget", type=int, default=None,
                    help="path-steps per method and seed (default: the tuner's planned spend)")
     b = p.add_argument_group("baselines")
@@ -175,11 +182,15 @@ def build(args: argparse.Namespace) -> Setup:
     start = scenario.paper_gains
     if args.start == "gentle":
         start = gentle_start(start, scenario.n)
-    space = GainSpace(start=start, n=scenario.n, tune=tune, kb_base=barrier_base(scenario, start),
+    space = GainSpace(start=start, n=scenario.n, tune=tune, box=parse_box(args.box or []),
+                      kb_base=barrier_base(scenario, start),
                       kb_limit=barrier_limits(scenario.n, scenario.dt, KB_EDGE_FRACTION), kb_horizon=scenario.t_final)
     patience = None if args.patience == 0 else args.patience
-    lr = {} if args.lr is None else {"lr": args.lr}
-    settings = TunerSettings(iterations=args.iterations, paths=args.paths, horizon=args.tune_horizon, **lr,
+    given = {} if args.lr is None else {"lr": args.lr}
+    if args.check_tail_level is not None:
+        given["check_tail_level"] = args.check_tail_level
+    settings = TunerSettings(iterations=args.iterations, paths=args.paths, horizon=args.tune_horizon, **given,
+                             frontier_checks=args.frontier_checks,
                              dtype=args.dtype, check_paths=args.check_paths, check_every=args.check_every,
                              patience=patience, compile=args.compile)
     verification = VerificationSettings(paths=args.verify_paths, batch=min(args.verify_batch, args.verify_paths),

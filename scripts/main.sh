@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The README's main job: set-up (idempotent), then autotune paper example 1 (the gains and the
-# barrier bounds kb) and print the table of tuned against paper gains (and a 100-candidate random
-# search on the same budget) on the same held-out noise, and write the trajectories figure (tuned
-# against paper gains on the same noise, between the bounds ±kc_i(t)) and the cost history.
+# The README's main job: set-up (idempotent), then autotune paper example 1 (the gains c_i, the
+# filter gain ζ and the barrier bounds kb) and print the table of tuned against paper gains (and
+# the start) on the same held-out noise, and write the trajectories figure (tuned against paper
+# gains on the same noise, between the bounds ±kc_i(t)) and the cost history.
 # Results: runs/paper-example-1/. Extra args go to cfc-tune.
 # `--resume auto` continues the run in $OUT after a Ctrl-C or a kill when its checkpoint is of
 # this same job, starts afresh where there is none, and refuses (exit 2, naming what differs)
@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 OUT=${OUT:-runs/paper-example-1}
-args=(--preset paper-example-1 --tune c,a,gamma,sigma,zeta,kb --lr 0.4 --check-tail-level 2e-4 --frontier-checks 3 --random-search 100 --verify-paths 12000 --out "$OUT")
+args=(--preset paper-example-1 --tune c,zeta,kb --box kb=0.1,4 --lr 0.4 --check-tail-level 2e-4 --frontier-checks 3 --verify-paths 12000 --out "$OUT")
 args+=(--plots)
 mkdir -p "$OUT"
 stamp="$(mktemp "$OUT/.started.XXXXXX")"  # tells this run's figure from an older one

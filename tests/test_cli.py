@@ -101,7 +101,7 @@ _BAD_TUNE_FLAGS = [
     (["--horizon", "0.15", "--dt", "0.1"], "whole number of steps"),
     (["--level", "2"], "--level 2.0: .*level"),
     *[([flag, value], f"{flag} {value}") for flag in ("--horizon", "--dt") for value in ("0", "-1", "nan", "inf")],
-    *[([flag, value], f"{flag} {value}") for flag in ("--lr", "--tune-horizon", "--grad-clip", "--fd-step",
+    *[([flag, value], f"{flag} {value}") for flag in ("--lr", "--adam-eps", "--tune-horizon", "--grad-clip", "--fd-step",
                                                       "--level", "--confidence") for value in ("0.0", "-1.0", "nan")],
     *[([flag, "-1"], f"{flag} -1") for flag in ("--paths", "--check-paths", "--check-every", "--verify-paths",
                                                  "--verify-batch", "--grad-checkpoint", "--patience",
@@ -112,6 +112,9 @@ _BAD_TUNE_FLAGS = [
     (["--seed", "-1"], "--seed: seed = -1"),
     (["--seed", str(2**40)], f"--seed: seed = {2**40}; give an int in"),
     (["--zeroth-order", "kappa"], "--zeroth-order kappa: .*unknown gain"),
+    (["--box", "kappa=0.1,4"], "--box kappa=0.1,4: unknown gain 'kappa'"),
+    (["--box", "kb=0.1"], "--box kb=0.1: give NAME=LO,HI with 0 < LO < HI"),
+    (["--box", "kb=4,0.1"], "--box kb=4,0.1: give NAME=LO,HI"),
     (["--horizon", "30", "--tune-horizon", "10", "--dt", "0.003"], "minibatch horizon 10 s .* not a whole number"),
 ]
 
@@ -413,3 +416,11 @@ def test_ctrl_c_while_the_input_is_read_exits_130(tmp_path, monkeypatch, capsys,
     assert "interrupted before the run started" in capsys.readouterr().err
     assert cli.verify_main([str(safe_gains), "--preset", "paper-example-1", "--config", str(cfg)]) == 130
     assert "interrupted before verification started" in capsys.readouterr().err
+
+
+def test_box_flag_sets_the_search_box_over_the_config(tmp_path):
+    cfg = tmp_path / "box.toml"
+    cfg.write_text('[scenario]\npreset = "paper-example-1"\n[box]\nkb = [0.2, 3.0]\nzeta = [2.0, 500.0]\n')
+    argv = ["--config", str(cfg), "--tune", "c,zeta,kb", "--box", "kb=0.1,4", "--out", str(tmp_path / "run")]
+    job = cli._build_job(cli._tune_parser().parse_args(argv), argv)
+    assert job.space.box["kb"] == (0.1, 4.0) and job.space.box["zeta"] == (2.0, 500.0)

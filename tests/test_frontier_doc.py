@@ -11,9 +11,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _doc_rows() -> list[list[str]]:
+def _doc_rows(header: str = "| c_1 | kb_2 scale | violating / 2,000 |") -> list[list[str]]:
     text = (ROOT / "docs" / "reproducing.md").read_text(encoding="utf-8")
-    head = text.index("| c_1 | kb_2 scale | violating / 2,000 |")
+    head = text.index(header)
     rows = []
     for line in text[head:].splitlines()[2:]:
         line = line.strip()
@@ -35,6 +35,19 @@ def test_frontier_table_rows_are_the_shipped_runs():
         assert float(est) == pytest.approx(r["tail_probability"], rel=0.05)
         assert float(late) == pytest.approx(r["rms_e_late"], abs=6e-4)
     assert re.search(r"python examples/frontier\.py", (ROOT / "docs" / "reproducing.md").read_text())
+
+
+def test_kb1_slice_table_rows_are_the_shipped_run():
+    runs = json.loads((ROOT / "examples" / "results" / "frontier_example_1_kb1.json").read_text())
+    by_design = {(r["c1"], r["kb1_scale"]): r for r in runs}
+    rows = _doc_rows("| c_1 | kb_1 scale | violating / 2,000 |")
+    assert len(rows) == len(runs) == 16
+    for c1, kb1, viol, upper, est, late in rows:
+        r = by_design[(float(c1), float(kb1))]
+        assert r["kb2_scale"] == 1.8 and r["paths"] == 2000 and int(viol) == r["violations"]
+        assert float(upper) == pytest.approx(r["upper"], rel=0.05)
+        assert float(est) == pytest.approx(r["tail_probability"], rel=0.05)
+        assert float(late) == pytest.approx(r["rms_e_late"], abs=6e-4)
 
 
 def test_example_2_with_kb_table_is_the_shipped_run():

@@ -15,7 +15,7 @@ README = ROOT / "README.md"
 SHIPPED = ROOT / "examples" / "results" / "paper_example_1_tuned.json"
 README_MAX_BYTES = 10_000
 EXAMPLE_MAX_LINES = 20
-COLUMNS = ("tuned", "paper", "random search", "start")
+COLUMNS = ("tuned", "paper", "random search", "start")  # those the run has (random search only with --random-search)
 
 
 def python_blocks(text: str) -> list[str]:
@@ -56,11 +56,12 @@ def _kb_text(kb: dict | None, vec) -> str:
 
 def headline_table(shipped: dict) -> str:
     """The README's headline block: the held-out comparison of the shipped run, and its gains."""
-    reps = {k: shipped["comparison"][k]["verification"] for k in COLUMNS}
+    columns = [k for k in COLUMNS if k in shipped["comparison"]]
+    reps = {k: shipped["comparison"][k]["verification"] for k in columns}
     first = reps["tuned"]
     level = first["level"]
     head = (f"| {first['paths']:,} held-out paths, {first['t_final']:g} s, dt = {first['dt']:g}, {first['dtype']} | "
-            + " | ".join(_label(shipped, k) for k in COLUMNS) + " |")
+            + " | ".join(_label(shipped, k) for k in columns) + " |")
     rows = [
         ("rms_e / rms_e_late", lambda r: f"{r['metrics']['rms_e']:.3f} / {r['metrics']['rms_e_late']:.3f}"),
         ("max \\|e\\|", lambda r: f"{r['metrics']['max_abs_e']:.2f}"),
@@ -69,8 +70,8 @@ def headline_table(shipped: dict) -> str:
         (f"verified (bound ≤ {level:g})", lambda r: "yes" if r["verified"] else "no"),
         ("rms u", lambda r: f"{r['metrics']['rms_u']:.1f}"),
     ]
-    lines = [head, "|---|" + "---:|" * len(COLUMNS)]
-    lines += ["| " + name + " | " + " | ".join(fmt(reps[k]) for k in COLUMNS) + " |" for name, fmt in rows]
+    lines = [head, "|---|" + "---:|" * len(columns)]
+    lines += ["| " + name + " | " + " | ".join(fmt(reps[k]) for k in columns) + " |" for name, fmt in rows]
     lines += ["", f"Tuned gains ({shipped['selected']}): {_gains_line(shipped['gains'])}."]
     return "\n".join(lines)
 
@@ -113,7 +114,8 @@ def test_headline_table_renders_every_column_from_its_own_report():
     lines = [ln for ln in headline_table(shipped).splitlines() if ln.startswith("| ")]
     rows = {ln.split(" | ")[0]: ln.split(" | ")[1:] for ln in lines}
     assert rows["| violating paths"][1].startswith("7 / ")
-    assert rows["| rms u"][3] == "123.5 |"
+    start = [k for k in COLUMNS if k in shipped["comparison"]].index("start")
+    assert rows["| rms u"][start].rstrip(" |") == "123.5" and len(rows["| rms u"]) == len(shipped["comparison"])
     assert rows["| verified (bound ≤ 0.001)"][0] == "no"
     assert _bound(3.9526e-4) == "4.0e-4" and _bound(0.97984) == "0.980" and _bound(2.496e-4) == "2.5e-4"
 

@@ -121,6 +121,21 @@ def test_tuner_reports_the_path_steps_it_simulated(ex1, space, simulated, early_
     assert run.curve[-1][1] == (chosen["score"] if run.passed_check else None)
 
 
+def test_tuner_budget_counts_the_frontier_checks(ex1, simulated):
+    # The start passes and one huge step fails (as in test_tuning_optimise): two bisection checks
+    # follow the loop, and the spend, the checks and the curve include them.
+    safe = cfc_torch.Gains.uniform(3, c=2.0, a=2.0, gamma=1.0, sigma=0.1, zeta=20.0)
+    space = GainSpace(start=safe, n=3, tune="c")
+    s = TunerSettings(iterations=1, paths=4, horizon=1.0, check_every=1, check_paths=8, lr=3.0, zeroth_order=(),
+                      grad_clip=None, frontier_checks=2, patience=None, compile=False)
+    vs = VerificationSettings(t_final=1.0, batch=8, compile=False)
+    plan = TunerBudget.of(ex1, space, s, vs)
+    run = run_tuner(ex1, space, settings=s, weights=CostWeights(), verification=vs)
+    assert [c["source"] for c in run.checks] == ["start", "iteration 1", "frontier check 1", "frontier check 2"]
+    assert run.spent == sum(simulated) == plan.planned(1) == plan.check + plan.iteration + 3 * plan.check
+    assert len(run.curve) == 4 and run.curve[-1][0] == run.spent
+
+
 def test_budget_gives_the_tuner_the_iterations_that_fit(ex1, space):
     plan = TunerBudget.of(ex1, space, TINY, TINY_V)
     assert plan.minibatch == 4 * 20 and plan.probes == 2 * 4 * 20 and plan.check == 6 * 50
@@ -314,7 +329,17 @@ def test_benchmark_budget_flag_sets_the_tuners_iterations(tmp_path):
     assert setup.plan.planned(setup.settings.iterations) <= 5000 < setup.plan.planned(setup.settings.iterations + 1)
 
 
+def test_benchmark_takes_the_main_jobs_box_check_level_and_frontier_checks():
+    args = bench._parser().parse_args([*BENCH_FLAGS, "--tune", "c,kb", "--box", "kb=0.1,4", "--check-tail-level",
+                                       "2e-4", "--frontier-checks", "2", "--methods", "gradient,random"])
+    setup = bench.build(args)
+    assert setup.space.box["kb"] == (0.1, 4.0) and setup.settings.check_tail_level == 2e-4
+    assert setup.settings.frontier_checks == 2 and setup.plan.frontier == 2
+    assert setup.budget == setup.plan.planned(3) == setup.plan.check * (1 + 2 + 2) + 3 * setup.plan.iteration
+
+
 @pytest.mark.parametrize("flags, field", [
+    (["--box", "kb=0"], "--box kb=0"),
     (["--methods", "gradient,simplex"], "--methods"),
     (["--seeds", "0,x"], "--seeds"),
     (["--seeds", "1,1"], "--seeds"),
@@ -329,7 +354,7 @@ def test_benchmark_bad_input_exits_2_naming_the_flag(tmp_path, capsys, flags, fi
     assert not (tmp_path / "r.json").exists()
 
 
-@pytest.mark.parametrize("name", ["tuners_example1_kb", "tuners_example1_full"])
+@pytest.mark.parametrize("name", ["tuners_example1_kb", "tuners_example1_full", "tuners_example1_main"])
 def test_docs_table_is_the_shipped_measurement(name):
     """docs/tuners.md shows the table and the command of each shipped result, the table is the one
     the file's data gives, and its summary is the median of its runs."""

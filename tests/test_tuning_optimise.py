@@ -316,3 +316,19 @@ def test_a_non_finite_gradient_skips_the_step_and_says_what_to_do(ex1, monkeypat
     assert "iteration 1: the minibatch gradient of c is not finite" in msg and "--zeroth-order zeta,zeta_m,c" in msg
     assert [h["step_skipped"] for h in res.history] == [True, True]
     assert torch.equal(res.state.theta, space.to_theta())
+
+
+def test_adam_eps_scales_the_steps_of_small_gradient_entries(ex1):
+    """Adam's first step is lr·g/(|g| + ε): about lr for every entry at torch's ε; once ε exceeds
+    the gradients, smaller and in proportion to |g| (the same ratios at two large ε)."""
+    space = GainSpace(start=SAFE, n=3, tune="c")
+    steps = {}
+    for eps in (1e-8, 1.0, 10.0):
+        s = _settings(iterations=1, check_every=0, lr=0.2, noise="fixed", adam_eps=eps, lr_schedule="constant")
+        res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.1, batch=4))
+        steps[eps] = (res.state.theta - space.to_theta()).abs()
+    assert torch.allclose(steps[1e-8], torch.full_like(steps[1e-8], 0.2), rtol=1e-2)
+    assert float(steps[1.0].max()) < 1e-3 and float(steps[1.0].max() / steps[1.0].min()) > 2.0
+    assert torch.allclose(steps[10.0] * 10.0, steps[1.0], rtol=1e-3)  # ≈ lr·g/ε
+    with pytest.raises(ValueError, match="adam_eps"):
+        TunerSettings(adam_eps=0.0)

@@ -28,7 +28,7 @@ def test_shipped_tuned_gains_reverify_on_fresh_noise(tmp_path, capsys):
 
     Not "verified again", which would be a coin flip by design (a 95 % bound passes with some
     probability only): the observed fraction on as many fresh paths must lie below the level,
-    which fails with negligible probability if the claim holds (the shipped gains showed 2 in
+    which fails with negligible probability if the claim holds (the shipped gains showed 5 in
     12,000) and with near certainty if the true probability were several times the level.
     """
     data = json.loads(TUNED.read_text())

@@ -127,12 +127,15 @@ class TunerBudget:
         probes: one iteration's central-difference probes (2 x entries in zeroth_order x paths x steps).
         check: one candidate on the check batch (check_paths x check steps).
         check_every: the tuner's check period (0: only the start and the last iterate).
+        frontier: the frontier-bisection checks after the loop (settings.frontier_checks; the
+            tuner skips them when there is no bracket, and then spends less).
     """
 
     minibatch: int
     probes: int
     check: int
     check_every: int
+    frontier: int = 0
 
     @classmethod
     def of(cls, scenario: Scenario, space: GainSpace, settings: TunerSettings,
@@ -141,7 +144,8 @@ class TunerBudget:
         steps = round(horizon / dt)
         fd = sum(sl.stop - sl.start for name, sl in space.layout() if name in settings.zeroth_order)
         return cls(minibatch=settings.paths * steps, probes=2 * fd * settings.paths * steps,
-                   check=settings.check_paths * check_steps(scenario, verification), check_every=settings.check_every)
+                   check=settings.check_paths * check_steps(scenario, verification), check_every=settings.check_every,
+                   frontier=settings.frontier_checks)
 
     @property
     def iteration(self) -> int:
@@ -155,8 +159,9 @@ class TunerBudget:
         return math.ceil(iterations / self.check_every) if self.check_every else 1
 
     def planned(self, iterations: int) -> int:
-        """Path-steps of a run of `iterations` iterations without early stop, start check included."""
-        return self.check + iterations * self.iteration + self.checks(iterations) * self.check
+        """Path-steps of a run of `iterations` iterations without early stop, start check and
+        frontier checks included."""
+        return self.check + iterations * self.iteration + (self.checks(iterations) + self.frontier) * self.check
 
     def iterations_within(self, budget: int) -> int:
         """The most iterations whose planned path-steps fit in `budget` (0 if not even one)."""
@@ -168,12 +173,12 @@ class TunerBudget:
     def curve(self, result: TuneResult, weights: CostWeights) -> tuple[int, list[tuple[int, float | None]]]:
         """(path-steps spent, [(path-steps so far, best passing check score or None)] after each
         check), read off the tuner's history: the start's check first, then every record that
-        carries a check, ranked with `better` as the tuner ranks them."""
+        carries a check, then the frontier checks, ranked with `better` as the tuner ranks them."""
         best = result.state.start_check
         spent = self.check
         points = [(spent, _score(best))]
-        for record in result.history:
-            spent += self.iteration
+        for record in [*result.history, *result.frontier]:
+            spent += self.iteration if "iteration" in record else 0  # a frontier record runs no minibatch
             if "check_passed" in record:
                 spent += self.check
                 entry = CheckEntry.from_record(record)
@@ -546,7 +551,8 @@ def run_tuner(scenario: Scenario, space: GainSpace, *, settings: TunerSettings, 
     theta = state.best.theta if state.best is not None else state.theta
     checks = [{**state.start_check.to_dict(), "source": "start"}] + [
         {**CheckEntry.from_record(r).to_dict(), "source": f"iteration {r['iteration']}"}
-        for r in result.history if "check_passed" in r]
+        for r in result.history if "check_passed" in r] + [
+        {**CheckEntry.from_record(r).to_dict(), "source": f"frontier check {r['check']}"} for r in result.frontier]
     return MethodRun(method="gradient", seed=settings.seed, gains=result.gains, theta=theta.detach().clone(),
                      passed_check=result.passed_check, source=result.source, spent=spent,
                      budget=planned if budget is None else budget, wall_s=wall, curve=curve, checks=checks,

@@ -49,7 +49,16 @@ from .config import Config, ConfigError, load_config, preset_scenario
 from .cost import CostWeights
 from .io import CheckpointError, remove_stale_temps, write_json
 from .optimise import TunerSettings, TuningInterrupted, minibatch_horizon
-from .params import KB_EDGE_FRACTION, GainSpace, ParamError, barrier_base, barrier_limits, gentle_start, parse_tune
+from .params import (
+    KB_EDGE_FRACTION,
+    GainSpace,
+    ParamError,
+    barrier_base,
+    barrier_limits,
+    gentle_start,
+    parse_box,
+    parse_tune,
+)
 from .settings import RiskConstraint
 from .report import comparison_table
 from .run import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_NOT_VERIFIED, EXIT_VERIFIED, RunError, TuneJob, run_job
@@ -318,6 +327,8 @@ def _tune_parser() -> argparse.ArgumentParser:
                    help="start gains: 'auto' (default: check the paper gains and their gentle variant, start from "
                         "the better), 'paper', 'gentle' (every c_i = c_min + 0.1) or a gains JSON file")
     p.add_argument("--c-min", type=float, help="floor of c (default 1.5, SPEC §3.3)")
+    p.add_argument("--box", action="append", metavar="NAME=LO,HI", help="search box of a gain minus its floor, "
+                   "e.g. --box kb=0.1,4 (the kb scale); repeatable; over the config's [box]")
     p.add_argument("--kb-edge", type=float, help="with --tune ...,kb: the fraction of the sampled loop's stability "
                    "edge dt·kb_i⁴/4 = 2 that tuned bounds may reach on channels 2..n (default 0.75)")
     g = p.add_argument_group("tuner")
@@ -326,6 +337,8 @@ def _tune_parser() -> argparse.ArgumentParser:
     g.add_argument("--tune-horizon", type=float, help="horizon of the minibatches (default 10 s, at most --horizon)")
     g.add_argument("--lr", type=float, help="learning rate in log-gain units (default 0.1)")
     g.add_argument("--optimizer", choices=("adam", "sgd"))
+    g.add_argument("--adam-eps", type=float, help="Adam's epsilon: about the size of the gradient entries that "
+                   "matter keeps the others near the start (default 1e-8; docs/guide.md)")
     g.add_argument("--lr-schedule", choices=("cosine", "constant"))
     g.add_argument("--noise", choices=("fresh", "fixed"), help="fresh minibatch noise every iteration, or fixed")
     g.add_argument("--dtype", choices=("float32", "float64"), help="minibatch precision (default float32)")
@@ -362,7 +375,7 @@ START_MODES = ("auto", "paper", "gentle")
 
 
 _TUNER_FLAGS = {"iterations": "--iterations", "paths": "--paths", "horizon": "--tune-horizon", "dt": "--dt",
-                "lr": "--lr", "grad_clip": "--grad-clip", "grad_checkpoint": "--grad-checkpoint",
+                "lr": "--lr", "adam_eps": "--adam-eps", "grad_clip": "--grad-clip", "grad_checkpoint": "--grad-checkpoint",
                 "check_every": "--check-every", "check_paths": "--check-paths",
                 "check_tail_level": "--check-tail-level", "seed": "--seed", "fd_step": "--fd-step",
                 "zeroth_order": "--zeroth-order", "frontier_checks": "--frontier-checks"}
@@ -374,7 +387,7 @@ def _tuner_settings(args: argparse.Namespace, cfgt: dict[str, Any], seed: int, c
     _check_positive_int("--patience", args.patience, 0, " (0: never stop early)")
     flags = {
         "iterations": args.iterations, "paths": args.paths, "horizon": args.tune_horizon, "dt": args.dt, "lr": args.lr,
-        "optimizer": args.optimizer, "lr_schedule": args.lr_schedule, "noise": args.noise, "dtype": args.dtype,
+        "optimizer": args.optimizer, "adam_eps": args.adam_eps, "lr_schedule": args.lr_schedule, "noise": args.noise, "dtype": args.dtype,
         "grad_clip": args.grad_clip, "grad_checkpoint": args.grad_checkpoint, "check_every": args.check_every,
         "check_paths": args.check_paths, "seed": seed, "check_tail_level": args.check_tail_level or None,
         "allow_infeasible": True if args.allow_infeasible else None, "compile": compile_, "fd_step": args.fd_step,
@@ -460,7 +473,8 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
         candidates = {nominal: start, "gentle": gentle_start(start, scenario.n, c_min)}
     kb_edge = args.kb_edge if args.kb_edge is not None else (cfg.kb_edge if cfg and cfg.kb_edge is not None
                                                              else KB_EDGE_FRACTION)
-    space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=cfg.box if cfg else {},
+    box = {**(cfg.box if cfg else {}), **parse_box(args.box or [])}
+    space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=box,
                       kb_base=barrier_base(scenario, start), kb_limit=barrier_limits(scenario.n, scenario.dt, kb_edge),
                       kb_horizon=scenario.t_final)
     refs = {}

@@ -215,7 +215,7 @@ class TuneResult:
 
 def _make_optimizer(settings: TunerSettings, theta: torch.Tensor,
                     saved: dict[str, Any] | None = None) -> torch.optim.Optimizer:
-    opt = (torch.optim.Adam([theta], lr=settings.lr) if settings.optimizer == "adam"
+    opt = (torch.optim.Adam([theta], lr=settings.lr, eps=settings.adam_eps) if settings.optimizer == "adam"
            else torch.optim.SGD([theta], lr=settings.lr, momentum=0.9))
     if saved is not None:
         opt.load_state_dict(saved)

@@ -26,7 +26,7 @@ s_i lives in the box (lo, hi) like any gain (floor 0), and hi is capped per chan
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -34,7 +34,7 @@ import torch
 from cfc_torch import BarrierBounds, Gains, Scenario, SumOfSines, sampled_loop_limit
 from cfc_torch.gains import default_zeta_m
 
-__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "KB_EDGE_FRACTION", "GainSpace", "ParamError", "barrier_base", "barrier_limits",
+__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "KB_EDGE_FRACTION", "GainSpace", "ParamError", "barrier_base", "barrier_limits", "parse_box",
            "gentle_start", "parse_tune"]
 
 GAIN_NAMES = ("c", "a", "gamma", "sigma", "zeta", "zeta_m", "kb")
@@ -116,6 +116,25 @@ def _inverse(value: torch.Tensor, floor: float, lo: float, hi: float | torch.Ten
     d = value.to(torch.float64) - floor
     hi_t = torch.as_tensor(hi, dtype=torch.float64)
     return torch.log(hi_t * (d - lo) / (hi_t - d))
+
+
+def parse_box(values: Sequence[str], flag: str = "--box") -> dict[str, tuple[float, float]]:
+    """Box overrides given as NAME=LO,HI strings (repeatable flag) as {name: (lo, hi)}.
+
+    Raises ParamError naming the flag, the value and the form on bad input."""
+    box = {}
+    for v in values:
+        name, _, rest = v.partition("=")
+        try:
+            lo, hi = (float(x) for x in rest.split(","))
+        except ValueError:
+            lo = hi = math.nan
+        if name not in GAIN_NAMES:
+            raise ParamError(f"{flag} {v}: unknown gain {name!r}; choose from {', '.join(GAIN_NAMES)}, e.g. {flag} kb=0.1,4")
+        if not (0 < lo < hi < math.inf):
+            raise ParamError(f"{flag} {v}: give NAME=LO,HI with 0 < LO < HI (bounds on gain - floor), e.g. {flag} kb=0.1,4")
+        box[name] = (lo, hi)
+    return box
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

@@ -94,6 +94,13 @@ class TunerSettings:
             against 9.3 s for 256 paths of 30 s on the 2-core CPU, docs/performance.md) or
             "float64".
         optimizer: "adam" (default) or "sgd" (with momentum 0.9).
+        adam_eps: Adam's ε, added to the root of the second-moment estimate. Adam steps every
+            entry by about lr whatever the size of its gradient, so an entry whose gradient is
+            1e-5 (a gain that barely matters) moves as fast as one at 1e-2; an ε near the size of
+            the gradients that matter (1e-3 on example 1, where the cost's gradient entries
+            lie between 1e-5 and 1e-2) scales the step of an entry with gradient g by about
+            |g| / (|g| + ε), so the gains that barely matter stay near the start. Default 1e-8
+            (torch's).
         lr, lr_schedule, lr_final, warmup: learning rate in θ units (log-gain: 0.1 changes a
             gain by ~10% per step); "cosine" decays from lr to lr·lr_final over the iterations
             after a linear warm-up of ``warmup`` iterations; "constant" keeps lr.
@@ -172,6 +179,7 @@ class TunerSettings:
     dt: float | None = None
     dtype: str = "float32"
     optimizer: str = "adam"
+    adam_eps: float = 1e-8
     lr: float = 0.1
     lr_schedule: str = "cosine"
     lr_final: float = 0.3
@@ -223,6 +231,9 @@ class TunerSettings:
             raise ValueError(f"TunerSettings.lr = {self.lr!r}; give a learning rate > 0, e.g. 0.05")
         if not (0 < self.lr_final <= 1):
             raise ValueError(f"TunerSettings.lr_final = {self.lr_final!r}; give a fraction in (0, 1]")
+        if not (isinstance(self.adam_eps, (int, float)) and self.adam_eps > 0 and math.isfinite(self.adam_eps)):
+            raise ValueError(f"TunerSettings.adam_eps = {self.adam_eps!r}; give a positive number, e.g. 1e-3 "
+                             "(about the size of the gradient entries that matter) or 1e-8 (torch's default)")
         if self.grad_clip is not None and not (self.grad_clip > 0):
             raise ValueError(f"TunerSettings.grad_clip = {self.grad_clip!r}; give a norm > 0 or None")
         for name, allowed in (("dtype", ("float32", "float64")), ("optimizer", _OPTIMISERS),
