@@ -131,7 +131,9 @@ def test_tuner_budget_counts_the_frontier_checks(ex1, simulated):
     vs = VerificationSettings(t_final=1.0, batch=8, compile=False)
     plan = TunerBudget.of(ex1, space, s, vs)
     run = run_tuner(ex1, space, settings=s, weights=CostWeights(), verification=vs)
-    assert [c["source"] for c in run.checks] == ["start", "iteration 1", "frontier check 1", "frontier check 2"]
+    assert [c["source"].split(":")[0] for c in run.checks] == ["start", "iteration 1", "frontier check 1",
+                                                               "frontier check 2"]
+    assert run.source in [c["source"] for c in run.checks]  # the selected design is one of the checks
     assert run.spent == sum(simulated) == plan.planned(1) == plan.check + plan.iteration + 3 * plan.check
     assert len(run.curve) == 4 and run.curve[-1][0] == run.spent
 

@@ -177,8 +177,9 @@ class TunerBudget:
         best = result.state.start_check
         spent = self.check
         points = [(spent, _score(best))]
-        for record in [*result.history, *result.frontier]:
-            spent += self.iteration if "iteration" in record else 0  # a frontier record runs no minibatch
+        records = [(self.iteration, r) for r in result.history] + [(0, r) for r in result.frontier]  # no minibatch
+        for minibatch, record in records:
+            spent += minibatch
             if "check_passed" in record:
                 spent += self.check
                 entry = CheckEntry.from_record(record)
@@ -552,7 +553,7 @@ def run_tuner(scenario: Scenario, space: GainSpace, *, settings: TunerSettings, 
     checks = [{**state.start_check.to_dict(), "source": "start"}] + [
         {**CheckEntry.from_record(r).to_dict(), "source": f"iteration {r['iteration']}"}
         for r in result.history if "check_passed" in r] + [
-        {**CheckEntry.from_record(r).to_dict(), "source": f"frontier check {r['check']}"} for r in result.frontier]
+        {**CheckEntry.from_record(r).to_dict(), "source": r["source"]} for r in result.frontier]
     return MethodRun(method="gradient", seed=settings.seed, gains=result.gains, theta=theta.detach().clone(),
                      passed_check=result.passed_check, source=result.source, spent=spent,
                      budget=planned if budget is None else budget, wall_s=wall, curve=curve, checks=checks,

@@ -281,7 +281,7 @@ class _Loop:
         kept = self.keep_if_better(entry, st.iteration, source, theta=theta)  # a failed check never beats the passing end
         b["lo" if entry.passed else "hi"] = kappa
         st.frontier_log.append({"check": b["done"], "kappa": kappa, "from": b["safe"], "towards": b["unsafe"],
-                                "kept": kept, **entry.record(), **self.space.describe(theta)})
+                                "source": source, "kept": kept, **entry.record(), **self.space.describe(theta)})
 
     def iteration_weights(self) -> CostWeights:
         st, w = self.state, self.weights

@@ -99,8 +99,8 @@ class TunerSettings:
             1e-5 (a gain that barely matters) moves as fast as one at 1e-2; an ε near the size of
             the gradients that matter (1e-3 on example 1, where the cost's gradient entries
             lie between 1e-5 and 1e-2) scales the step of an entry with gradient g by about
-            |g| / (|g| + ε), so the gains that barely matter stay near the start. Default 1e-8
-            (torch's).
+            |g| / (|g| + ε), so the gains that barely matter stay near the start. On example 1 that
+            did not improve the tuned design (docs/guide.md), so the default stays torch's 1e-8.
         lr, lr_schedule, lr_final, warmup: learning rate in θ units (log-gain: 0.1 changes a
             gain by ~10% per step); "cosine" decays from lr to lr·lr_final over the iterations
             after a linear warm-up of ``warmup`` iterations; "constant" keeps lr.
