@@ -149,16 +149,19 @@ def dead_zone(v: np.ndarray, c_r: float, c_l: float, m_r: float, m_l: float) -> 
                     np.where(v <= c_l, m_l * (v - c_l), 0.0))
 
 
-def fuzzy_basis(X: np.ndarray) -> np.ndarray:
-    """S = Phi^T Phi = sum_l phi_l(X)^2 (Lemma 3, eqs. 73-74, SPEC 3.2, E2).
-
-    X: (paths, 4).  mu_l(s) = exp(-(s - (l-4))^2 / 2); phi is the softmax over the
-    7 rules of the log-memberships sum_j log mu_l(X_j) (stable where the plain
-    quotient would be 0/0)."""
+def fuzzy_phi(X: np.ndarray) -> np.ndarray:
+    """phi_l(X), l = 1..7 (eq. 74): the softmax over the 7 rules of the log-memberships
+    sum_j log mu_l(X_j), mu_l(s) = exp(-(s - (l-4))^2 / 2) (stable where the plain quotient
+    would be 0/0).  X: (paths, 4) -> (paths, 7)."""
     logm = -0.5 * np.sum((X[:, :, None] - CENTRES[None, None, :]) ** 2, axis=1)  # (paths, 7)
     logm = logm - np.max(logm, axis=1, keepdims=True)
     e = np.exp(logm)
-    phi = e / np.sum(e, axis=1, keepdims=True)
+    return e / np.sum(e, axis=1, keepdims=True)
+
+
+def fuzzy_basis(X: np.ndarray) -> np.ndarray:
+    """S = Phi^T Phi = sum_l phi_l(X)^2 (Lemma 3, eqs. 73-74, SPEC 3.2, E2).  X: (paths, 4)."""
+    phi = fuzzy_phi(X)
     return np.sum(phi * phi, axis=1)
 
 
@@ -203,7 +206,8 @@ def r_rates(r: np.ndarray, w_next: np.ndarray, alpha: np.ndarray, c: np.ndarray)
 
 
 def unpack(s: np.ndarray, n: int):
-    """Split the state rows into (x, w_2..n, zeta2_2..n, r, theta) views."""
+    """Split the state rows into (x, w_2..n, zeta2_2..n, r, theta) views (a variant's
+    state, if any, follows in s[:, 5n-2:], see variant_state)."""
     x = s[:, 0:n]
     w = s[:, n:2 * n - 1]
     z2 = s[:, 2 * n - 1:3 * n - 2]
@@ -212,12 +216,36 @@ def unpack(s: np.ndarray, n: int):
     return x, w, z2, r, th
 
 
+# ----------------------------------------------------------------------------------
+# Controller variants (docs/model.md, "Controller variants"): each adds a term to
+# alpha_i and has a state of its own, stored after theta_hat.
+#   integral-action:      eta (1):    alpha_1 -= U tanh(eta / U),  eta' = k_I xi_1 K_1 / kb_1^4
+#   weight-vector:        W_i (7 per channel): the norm term of alpha_i is replaced by
+#                         -W_i . phi(X_i),  W_i' = Gamma_i (xi_i^3 phi(X_i) / K_i - sigma_i W_i),
+#                         theta_hat held
+#   disturbance-observer: p_i (1 per channel): d_i = p_i + ell_i x_i; the norm term of alpha_i
+#                         is replaced by -d_i (+ w_i-dot for i >= 2), p_i' = -ell_i (d_i + b_i),
+#                         b_i = x_{i+1} (i < n), m_hat v (i = n); p_i(0) = -ell_i x_i(0); theta_hat held
+# ----------------------------------------------------------------------------------
+def variant_rows(variant: dict | None, n: int) -> int:
+    if variant is None:
+        return 0
+    return {"integral-action": 1, "weight-vector": n * N_RULES, "disturbance-observer": n}[variant["name"]]
+
+
+def variant_state(s: np.ndarray, n: int) -> np.ndarray:
+    return s[:, 5 * n - 2:]
+
+
 def controller(t: float, s: np.ndarray, ex: Example, g: dict, kb_rate_sign: float,
-               m_hat: float) -> dict:
+               m_hat: float, variant: dict | None = None) -> dict:
     """SPEC 4 steps 1-3 at (t_k, s_k) for all paths.  Returns the control, the
     diagnostic signals and the time derivatives of the controller states."""
     n = ex.n
     x, w, z2, r, th = unpack(s, n)
+    eta = variant_state(s, n)
+    vname = None if variant is None else variant["name"]
+    replaces = vname in ("weight-vector", "disturbance-observer")
     c, a, gam, sig = g["c"], g["a"], g["gamma"], g["sigma"]
     zeta, zeta_m = g["zeta"], g["zeta_m"]
     P = s.shape[0]
@@ -234,6 +262,7 @@ def controller(t: float, s: np.ndarray, ex: Example, g: dict, kb_rate_sign: floa
     xi = np.empty((P, n)); K = np.empty((P, n)); S = np.empty((P, n))
     alpha = np.empty((P, n))    # alpha_1..alpha_{n-1}; column n-1 holds the bracket of v
     z1 = np.empty((P, n - 1))   # zeta_{i,1}, i = 2..n
+    PHI = np.empty((P, n, N_RULES))
 
     # step 2: channels in sequence (X_i needs w_i-dot = zeta_{i,1}, which needs alpha_{i-1})
     for i in range(n):
@@ -245,12 +274,22 @@ def controller(t: float, s: np.ndarray, ex: Example, g: dict, kb_rate_sign: floa
         K[:, i] = barrier(kb[i], xi[:, i])
         X_i = np.stack([x[:, i], W[:, i], Wd[:, i], xi[:, i]], axis=1)   # SPEC 3.2
         S[:, i] = fuzzy_basis(X_i)
+        PHI[:, i] = fuzzy_phi(X_i)
         B_i = kb_rate_sign * xi[:, i] * kbd[i] / kb[i]                   # SPEC E3
-        base = law_common(c[i], a[i], th[:, i], z_i, xi[:, i], K[:, i], S[:, i], B_i)
+        base = law_common(c[i], a[i], 0.0 if replaces else th[:, i], z_i, xi[:, i], K[:, i], S[:, i], B_i)
         if i == 0:
             alpha[:, 0] = base + xdd                                     # eq. 25
         else:
             alpha[:, i] = base - 0.25 * xi[:, i] * K[:, i]               # eqs. 39 / 53
+        if vname == "integral-action" and i == 0:
+            U = variant["limit"]
+            alpha[:, 0] -= U * np.tanh(eta[:, 0] / U)
+        elif vname == "weight-vector":
+            alpha[:, i] -= np.sum(eta[:, i * N_RULES:(i + 1) * N_RULES] * PHI[:, i], axis=1)
+        elif vname == "disturbance-observer":
+            alpha[:, i] -= eta[:, i] + variant["ell"][i] * x[:, i]
+            if i >= 1:
+                alpha[:, i] += Wd[:, i]
     v = alpha[:, n - 1] / m_hat                                          # eq. 53, E5
     # step 3
     u = dead_zone(v, **ex.dead_zone)
@@ -258,10 +297,23 @@ def controller(t: float, s: np.ndarray, ex: Example, g: dict, kb_rate_sign: floa
     # rates of the controller states, all at s_k
     wdot, z2dot = filter_rates(z1, z2, zeta_m)                           # eq. 13
     rdot = r_rates(r, w, alpha, c)                                       # eqs. 26, 40, 54
-    thdot = theta_rate(gam[None, :], a[None, :], sig[None, :], th, xi, K, S)
+    thdot = np.zeros_like(th) if replaces else theta_rate(gam[None, :], a[None, :], sig[None, :], th, xi, K, S)
+    etadot = np.zeros_like(eta)
+    if vname == "integral-action":
+        etadot[:, 0] = variant["k_I"] * xi[:, 0] * K[:, 0] / kb[0] ** 4
+    elif vname == "weight-vector":
+        for i in range(n):
+            Wi = eta[:, i * N_RULES:(i + 1) * N_RULES]
+            etadot[:, i * N_RULES:(i + 1) * N_RULES] = variant["Gamma"][i] * (
+                (xi[:, i] ** 3 / K[:, i])[:, None] * PHI[:, i] - sig[i] * Wi)
+    elif vname == "disturbance-observer":
+        b = np.concatenate([x[:, 1:], (m_hat * v)[:, None]], axis=1)
+        for i in range(n):
+            d_i = eta[:, i] + variant["ell"][i] * x[:, i]
+            etadot[:, i] = -variant["ell"][i] * (d_i + b[:, i])
 
     return dict(xi=xi, K=K, S=S, v=v, u=u, W=W, wdot=wdot, z2dot=z2dot,
-                rdot=rdot, thdot=thdot)
+                rdot=rdot, thdot=thdot, etadot=etadot)
 
 
 def euler_step(s: np.ndarray, ctl: dict, ex: Example, dt: float, dW: np.ndarray) -> np.ndarray:
@@ -270,15 +322,18 @@ def euler_step(s: np.ndarray, ctl: dict, ex: Example, dt: float, dW: np.ndarray)
     x = s[:, :n]
     F = ex.drift(x, ctl["u"])
     G = ex.diffusion(x)                                   # (paths, n, r)
-    ds = np.concatenate([F, ctl["wdot"], ctl["z2dot"], ctl["rdot"], ctl["thdot"]], axis=1)
+    ds = np.concatenate([F, ctl["wdot"], ctl["z2dot"], ctl["rdot"], ctl["thdot"], ctl["etadot"]], axis=1)
     s_new = s + ds * dt
     s_new[:, :n] += np.einsum("pnr,pr->pn", G, dW)
     return s_new
 
 
-def initial_state(ex: Example, paths: int) -> np.ndarray:
+def initial_state(ex: Example, paths: int, variant: dict | None = None) -> np.ndarray:
     n = ex.n
-    row = np.concatenate([ex.x0, np.zeros(n - 1), np.zeros(n - 1), ex.r0, ex.theta0])
+    eta0 = np.zeros(variant_rows(variant, n))
+    if variant is not None and variant["name"] == "disturbance-observer":
+        eta0 = -np.asarray(variant["ell"], dtype=np.float64) * ex.x0      # d_hat(0) = 0
+    row = np.concatenate([ex.x0, np.zeros(n - 1), np.zeros(n - 1), ex.r0, ex.theta0, eta0])
     return np.tile(row, (paths, 1))
 
 
@@ -294,8 +349,14 @@ def _prepare_gains(gains: dict, n: int) -> dict:
 # The simulation loop with the failure / violation bookkeeping
 # ----------------------------------------------------------------------------------
 def simulate_numpy(example: int, gains: dict, eps: np.ndarray, dt: float, *,
-                   kb_rate_sign: float = +1.0, m_hat: float = 1.0) -> dict:
+                   kb_rate_sign: float = +1.0, m_hat: float = 1.0, variant: dict | None = None,
+                   kb: tuple | None = None) -> dict:
     """Run the reference scheme on noise eps (steps, paths, r); dW_k = sqrt(dt) eps[k].
+
+    variant: None (the paper's structure) or {"name": ..., settings and parameters}, e.g.
+    {"name": "integral-action", "limit": 5.0, "k_I": 2.0} (see "Controller variants" above).
+    kb: None (the example's barrier bounds) or (offset, amplitude, omega) with
+    kb_i(t) = offset_i + amplitude_i sin(omega_i t), one sine per channel.
 
     Failure: a not-yet-failed path fails at t_k if some K_i <= 0, some state entry
     is non-finite or exceeds 1e6 in absolute value, or v is non-finite; from then on
@@ -304,6 +365,10 @@ def simulate_numpy(example: int, gains: dict, eps: np.ndarray, dt: float, *,
     Violation: first k with |x_i,k| >= kc_i(t_k) for some i, or the failure index.
     """
     ex = get_example(example)
+    if kb is not None:
+        off, amp, om = (np.asarray(v, dtype=np.float64) for v in kb)
+        ex.kb = lambda t: off + amp * np.sin(om * t)
+        ex.kb_dot = lambda t: amp * om * np.cos(om * t)
     n = ex.n
     eps = np.asarray(eps, dtype=np.float64)
     steps, P, _r = eps.shape
@@ -312,6 +377,7 @@ def simulate_numpy(example: int, gains: dict, eps: np.ndarray, dt: float, *,
 
     t = np.arange(steps + 1, dtype=np.float64) * dt
     rec = {k: np.zeros((steps + 1, P, n)) for k in ("x", "xi", "r", "theta", "w")}
+    rec["eta"] = np.zeros((steps + 1, P, variant_rows(variant, n)))
     rec["v"] = np.zeros((steps + 1, P))
     rec["u"] = np.zeros((steps + 1, P))
     failed = np.zeros(P, dtype=bool)
@@ -319,11 +385,11 @@ def simulate_numpy(example: int, gains: dict, eps: np.ndarray, dt: float, *,
     violated = np.zeros(P, dtype=bool)
     t_violated = np.full(P, np.inf)
 
-    s = initial_state(ex, P)
+    s = initial_state(ex, P, variant)
     with np.errstate(all="ignore"):
         for k in range(steps + 1):
             tk = t[k]
-            ctl = controller(tk, s, ex, g, kb_rate_sign, m_hat)
+            ctl = controller(tk, s, ex, g, kb_rate_sign, m_hat, variant)
 
             # failure at t_k
             bad = (np.any(ctl["K"] <= 0.0, axis=1)
@@ -346,6 +412,7 @@ def simulate_numpy(example: int, gains: dict, eps: np.ndarray, dt: float, *,
             rec["xi"][k] = ctl["xi"]
             rec["r"][k] = r
             rec["theta"][k] = th
+            rec["eta"][k] = variant_state(s, n)
             rec["w"][k, :, 0] = ctl["W"][:, 0]
             rec["w"][k, :, 1:] = w
             rec["v"][k] = np.where(failed, 0.0, ctl["v"])
@@ -362,7 +429,7 @@ def simulate_numpy(example: int, gains: dict, eps: np.ndarray, dt: float, *,
             s = np.where(keep[:, None], s, cand)
 
     return dict(t=t, x=rec["x"], xi=rec["xi"], r=rec["r"], theta=rec["theta"], w=rec["w"],
-                v=rec["v"], u=rec["u"], failed=failed, t_failed=t_failed,
+                v=rec["v"], u=rec["u"], eta=rec["eta"], failed=failed, t_failed=t_failed,
                 violated=violated, t_violated=t_violated)
 
 

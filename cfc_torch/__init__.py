@@ -14,6 +14,8 @@ from ._errors import ScenarioError as ScenarioError
 from .barrier import BarrierBounds as BarrierBounds
 from .barrier import sampled_loop_limit as sampled_loop_limit
 from .deadzone import DeadZone as DeadZone
+from .design import Design as Design
+from .design import load_design as load_design
 from .filters import FirstOrderFilter as FirstOrderFilter
 from .filters import ImplicitLevantFilter as ImplicitLevantFilter
 from .filters import LevantFilter as LevantFilter
@@ -35,7 +37,14 @@ from .signals import sines as sines
 from .simulate import ScenarioWarning as ScenarioWarning
 from .simulate import simulate as simulate
 from .stats import clopper_pearson_upper as clopper_pearson_upper
+from .stats import pass_probability as pass_probability
+from .stats import pass_probability_at_rate as pass_probability_at_rate
 from .stats import paths_needed as paths_needed
 from .stats import tail_exceedance as tail_exceedance
+from .variants import ControllerVariant as ControllerVariant
+from .variants import DisturbanceObserver as DisturbanceObserver
+from .variants import IntegralAction as IntegralAction
+from .variants import WeightVectorFuzzy as WeightVectorFuzzy
+from .variants import variant_from_dict as variant_from_dict
 
 __version__ = "0.1.0"  # the one place of the version (pyproject and tuning read it)

@@ -174,10 +174,10 @@ def rollout_with_adjoint(engine: Engine, state: LoopState, sig: torch.Tensor, ep
 
     Args:
         sig: (steps, cols) signal rows.  eps: (steps, paths, r) noise.
-        gains: (c, a, gamma, sigma) (n, P, 1), (zeta, zeta_m) (P, 1).
+        gains: the step's gains tuple (see `cfc_torch._step.step`).
         segment: steps between stored states (memory/time trade-off).
     """
     S0, Bm0 = pack_state(state)
     G = pack_gains(gains).contiguous()
     S, Bm = _Rollout.apply(engine, Bm0, sig, eps, segment, S0.contiguous(), G)
-    return unpack_state(S, Bm, state.x.shape[0])
+    return unpack_state(S, Bm, state.x.shape[0], state.eta.shape[0])

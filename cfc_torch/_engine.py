@@ -30,17 +30,26 @@ import torch
 
 from ._step import LoopState, Record, StepConfig, step
 
-__all__ = ["Engine", "get_engine", "eager_twin", "pack_state", "unpack_state", "pack_gains", "unpack_gains"]
+__all__ = ["Engine", "get_engine", "eager_twin", "pack_state", "unpack_state", "pack_gains", "unpack_gains",
+           "state_layout", "variant_param_rows"]
 
 BOOL_FIELDS = ("failed", "violated")
 FLOAT_FIELDS = tuple(f for f in LoopState._fields if f not in BOOL_FIELDS)
 
 
-def _widths(n: int) -> dict[str, int]:
-    """Rows of each float field in the packed state (channels-first fields have n or n-1)."""
-    width = {"x": n, "w": n - 1, "z2": n - 1, "r": n, "theta": n,
+def _widths(n: int, m: int) -> dict[str, int]:
+    """Rows of each float field in the packed state (channels-first fields have n or n-1; the
+    controller variant's state eta has m)."""
+    width = {"x": n, "w": n - 1, "z2": n - 1, "r": n, "theta": n, "eta": m,
              "peak_x": n, "peak_xi": n, "min_margin_x": n, "min_margin_xi": n}
     return {f: width.get(f, 1) for f in FLOAT_FIELDS}
+
+
+def state_layout(cfg: StepConfig) -> tuple[int, int]:
+    """(n, m): the scenario's channels and the rows of its controller variant's state."""
+    sc = cfg.scenario
+    variant = sc.options.variant
+    return sc.n, 0 if variant is None else variant.state_rows(sc.n, sc.fuzzy.rules)
 
 
 def _pack_fields(fields) -> torch.Tensor:
@@ -60,20 +69,21 @@ def _flat_rows(fields) -> tuple[torch.Tensor, ...]:
     return tuple(r for f in fields for r in (f if isinstance(f, tuple) else (f,)))
 
 
-def _unpack_fields(S, n: int) -> tuple:
+def _unpack_fields(S, n: int, m: int) -> tuple:
     """One item per float field of LoopState, from S (D, P, M) or from the tuple of its D rows.
 
     From S: views, channels-first (w, P, M) or one row (P, M). From rows: a channel field is
     the tuple of its rows (as `step` accepts them), a one-row field the row itself.
     """
     out, at = [], 0
-    for f, wdt in _widths(n).items():
+    for f, wdt in _widths(n, m).items():
         out.append(S[at : at + wdt] if f in _CHANNEL_FIELDS else S[at])
         at += wdt
     return tuple(out)
 
 
-_CHANNEL_FIELDS = frozenset(("x", "w", "z2", "r", "theta", "peak_x", "peak_xi", "min_margin_x", "min_margin_xi"))
+_CHANNEL_FIELDS = frozenset(("x", "w", "z2", "r", "theta", "eta", "peak_x", "peak_xi", "min_margin_x",
+                             "min_margin_xi"))
 
 
 def pack_state(state: LoopState) -> tuple[torch.Tensor, torch.Tensor]:
@@ -87,21 +97,30 @@ def _join(fields: tuple[torch.Tensor, ...], Bm: torch.Tensor) -> LoopState:
     return LoopState(**dict(zip(FLOAT_FIELDS, fields, strict=True)), failed=Bm[0], violated=Bm[1])
 
 
-def unpack_state(S: torch.Tensor, Bm: torch.Tensor, n: int) -> LoopState:
-    return _join(_unpack_fields(S, n), Bm)
+def unpack_state(S: torch.Tensor, Bm: torch.Tensor, n: int, m: int) -> LoopState:
+    return _join(_unpack_fields(S, n, m), Bm)
 
 
 def pack_gains(g: tuple[torch.Tensor, ...]) -> torch.Tensor:
-    """(c, a, gamma, sigma) (n, P, 1), (zeta, zeta_m) (P, 1), kb offsets (n, P, 1) and kb
-    amplitudes (n·K, P, 1) -> G (5n + 2 + n·K, P, 1)."""
-    return torch.cat([*g[:4], g[4][None], g[5][None], *g[6:]], dim=0)
+    """(c, a, gamma, sigma) (n, P, 1), (zeta, zeta_m) (P, 1), kb offsets (n, P, 1), kb
+    amplitudes (n·K, P, 1) and the variant's parameters (g, P, 1) -> G (5n + 2 + g + n·K, P, 1),
+    packed as c, a, γ, σ, ζ, ζ_m, variant, offsets, amplitudes."""
+    return torch.cat([*g[:4], g[4][None], g[5][None], g[8], g[6], g[7]], dim=0)
 
 
-def unpack_gains(G: torch.Tensor, n: int) -> tuple[torch.Tensor, ...]:
-    """The inverse of pack_gains (K follows from G's length)."""
+def unpack_gains(G: torch.Tensor, n: int, g: int) -> tuple[torch.Tensor, ...]:
+    """The inverse of pack_gains for g variant rows (K follows from G's length)."""
     k = 4 * n
-    return (G[0:n], G[n : 2 * n], G[2 * n : 3 * n], G[3 * n : k], G[k], G[k + 1], G[k + 2 : k + 2 + n],
-            G[k + 2 + n :])
+    o = k + 2 + g
+    return (G[0:n], G[n : 2 * n], G[2 * n : 3 * n], G[3 * n : k], G[k], G[k + 1], G[o : o + n], G[o + n :],
+            G[k + 2 : o])
+
+
+def variant_param_rows(cfg: StepConfig) -> int:
+    """Rows of the controller variant's parameters in the packed gains (0: the paper's structure)."""
+    sc = cfg.scenario
+    variant = sc.options.variant
+    return 0 if variant is None else sum(rows for _, rows in variant.param_rows(sc.n))
 
 
 @dataclass(eq=False)
@@ -137,14 +156,15 @@ class Engine:
 
 
 def _make_pure(cfg: StepConfig):
-    n = cfg.scenario.n
+    n, m = state_layout(cfg)
+    gv = variant_param_rows(cfg)
 
     def forward(S, Bm, sig, eps, G):
-        st, _ = step(unpack_state(S, Bm, n), sig, eps, unpack_gains(G, n), cfg, stack=False)
+        st, _ = step(unpack_state(S, Bm, n, m), sig, eps, unpack_gains(G, n, gv), cfg, stack=False)
         return pack_state(st)
 
     def forward_record(S, Bm, sig, eps, G):
-        st, rec = step(unpack_state(S, Bm, n), sig, eps, unpack_gains(G, n), cfg)
+        st, rec = step(unpack_state(S, Bm, n, m), sig, eps, unpack_gains(G, n, gv), cfg)
         return (*pack_state(st), *rec)
 
     def vjp(S, Bm, sig, eps, G, cot, acc):
@@ -153,10 +173,10 @@ def _make_pure(cfg: StepConfig):
         # Rows in, rows out, so the step's backward stays one loop over the paths, each
         # cotangent row written straight into its slice of the packed output.
         def f(rows, gains_):
-            st, _ = step(_join(_unpack_fields(rows, n), Bm), sig, eps, gains_, cfg, stack=False)
+            st, _ = step(_join(_unpack_fields(rows, n, m), Bm), sig, eps, gains_, cfg, stack=False)
             return _flat_rows(getattr(st, k) for k in FLOAT_FIELDS)
 
-        _, pullback = torch.func.vjp(f, S.unbind(0), unpack_gains(G, n))
+        _, pullback = torch.func.vjp(f, S.unbind(0), unpack_gains(G, n, gv))
         cot_rows, cot_gains = pullback(cot.unbind(0))
         return torch.stack(cot_rows, 0), acc + pack_gains(cot_gains)
 

@@ -47,11 +47,12 @@ def SIG_COLUMNS(n: int, terms: int = 1) -> dict[str, slice]:
 class LoopState(NamedTuple):
     """The loop carry. B = (P, paths); channels first, so paths are the innermost axis.
 
-    Dynamics: x (n, *B), w (n-1, *B), z2 (n-1, *B), r (n, *B), theta (n, *B).
+    Dynamics: x (n, *B), w (n-1, *B), z2 (n-1, *B), r (n, *B), theta (n, *B), eta (m, *B) the
+    controller variant's state (m = 0 for the paper's structure, `cfc_torch.variants`).
     Status: failed, violated (*B,) bool; t_failed, t_violated (*B,) (inf when none); status (*B,)
     the PathStatus code of a failed path (0 while it runs), a float row like the dynamics (the
     engine packs every float field into one tensor; codes 0-3 are exact in float32).
-    Running summaries (*B,): int_e2, int_e2_late, int_u2, int_v2, barrier_x, barrier_xi,
+    Running summaries (*B,): int_e2, int_e2_late, int_e_late, int_u2, int_v2, barrier_x, barrier_xi,
     max_abs_e, max_abs_u, max_abs_v, log_survival (Brownian bridge); (n, *B): peak_x (max |x|/kc),
     peak_xi (max |ξ|/kb), min_margin_x (min kc - |x|), min_margin_xi (min kb - |ξ|).
     """
@@ -61,6 +62,7 @@ class LoopState(NamedTuple):
     z2: torch.Tensor
     r: torch.Tensor
     theta: torch.Tensor
+    eta: torch.Tensor
     failed: torch.Tensor
     t_failed: torch.Tensor
     status: torch.Tensor
@@ -68,6 +70,7 @@ class LoopState(NamedTuple):
     t_violated: torch.Tensor
     int_e2: torch.Tensor
     int_e2_late: torch.Tensor
+    int_e_late: torch.Tensor
     int_u2: torch.Tensor
     int_v2: torch.Tensor
     barrier_x: torch.Tensor
@@ -92,6 +95,7 @@ class Record(NamedTuple):
     w: torch.Tensor  # w[0] = x_d
     v: torch.Tensor
     u: torch.Tensor
+    eta: torch.Tensor  # (m, *B), the controller variant's state
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,9 +123,11 @@ def _rows(field) -> tuple[torch.Tensor, ...]:
     return field if isinstance(field, tuple) else field.unbind(0)
 
 
-def _whole(field) -> torch.Tensor:
-    """A channel field as one (w, *B) tensor."""
-    return torch.stack(field, 0) if isinstance(field, tuple) else field
+def _whole(field, like: torch.Tensor | None = None) -> torch.Tensor:
+    """A channel field as one (w, *B) tensor (an empty tuple of rows: (0, *like.shape))."""
+    if isinstance(field, tuple):
+        return torch.stack(field, 0) if field else like.new_zeros((0, *like.shape))
+    return field
 
 
 def _sum(rows):
@@ -170,7 +176,8 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
         eps: standard normal noise ε_k, shape (paths, r); ΔW_k = sqrt(dt) ε_k, shared over P.
             Unused (may be None) when final=True.
         gains: (c, a, gamma, sigma) shaped (n, P, 1), (zeta, zeta_m) shaped (P, 1), then the
-            barrier bounds' offsets (n, P, 1) and amplitudes (n·K, P, 1) (see SIG_COLUMNS).
+            barrier bounds' offsets (n, P, 1) and amplitudes (n·K, P, 1) (see SIG_COLUMNS), then
+            the controller variant's parameters (g, P, 1) (g = 0 for the paper's structure).
         stack: False returns the new carry's channel fields as tuples of rows (P, M), for the
             engine to pack all rows with one concatenation (one copy less per row).
 
@@ -190,14 +197,14 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     kb, kb_dot = _barrier_bounds(sig[col["kb_basis"]].unbind(0), sig[col["kb_basis_rate"]].unbind(0),
                                  gains[6].unbind(0), gains[7].unbind(0), n)
     w_int, w_late = sig[col["w_int"]][0], sig[col["w_late"]][0]
-    X, W, Z2, R, TH = (_rows(f) for f in (state.x, state.w, state.z2, state.r, state.theta))
+    X, W, Z2, R, TH, ETA = (_rows(f) for f in (state.x, state.w, state.z2, state.r, state.theta, state.eta))
     c, a, gamma, sigma = (g.unbind(0) for g in gains[:4])
     zeta, zeta_m = gains[4], gains[5]
 
     laws = law_rows(X, W, Z2, R, TH, xd, xd_dot, kb, kb_dot, (c, a, gamma, sigma, zeta, zeta_m),
-                    sc.command_filter, sc.fuzzy, sc.options)
+                    sc.command_filter, sc.fuzzy, sc.options, eta=ETA, variant_params=gains[8].unbind(0))
     alive = ~state.failed
-    state_ok = _all_ok((*X, *W, *Z2, *R, *TH), limit=cfg.state_limit)
+    state_ok = _all_ok((*X, *W, *Z2, *R, *TH, *ETA), limit=cfg.state_limit)
     v_finite = torch.isfinite(laws.v)
     ok_now = laws.barrier_ok & v_finite & state_ok
     bad_now = alive & ~ok_now
@@ -236,6 +243,7 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     new = dict(
         int_e2=state.int_e2 + wa * e2,
         int_e2_late=state.int_e2_late + wa * w_late * e2,
+        int_e_late=state.int_e_late + wa * w_late * e,
         int_u2=state.int_u2 + wa * u2,
         int_v2=state.int_v2 + wa * v2,
         barrier_x=state.barrier_x + wa * bx,
@@ -251,7 +259,7 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     B = e.shape
     x_whole = _whole(state.x)
     rec = Record(x=x_whole, xi=torch.stack(laws.xi, 0), r=_whole(state.r), theta=_whole(state.theta),
-                 w=torch.stack([xd.expand(B), *W], 0), v=v, u=u)
+                 w=torch.stack([xd.expand(B), *W], 0), v=v, u=u, eta=_whole(state.eta, e))
 
     failed = state.failed | bad_now
     status = _stop_reason(state.status, bad_now, state_ok, laws.barrier_ok)
@@ -287,7 +295,8 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
         z2_c.append(zj)
     r_c = [R[i] + dt * laws.r_dot[i] for i in range(n)]
     th_c = [TH[i] + dt * laws.theta_dot[i] for i in range(n)]
-    cand_ok = _all_ok((*x_c, *w_c, *z2_c, *r_c, *th_c))
+    eta_c = [h_ + dt * d_ for h_, d_ in zip(ETA, laws.eta_dot, strict=True)]
+    cand_ok = _all_ok((*x_c, *w_c, *z2_c, *r_c, *th_c, *eta_c))
     alive_next = alive_now & cand_ok
     late_fail = alive_now & ~cand_ok
     t_failed = torch.where(late_fail, t_now + dt, t_failed)
@@ -324,6 +333,7 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
 
     nxt = state._replace(
         x=carry(x_c, X), w=carry(w_c, W), z2=carry(z2_c, Z2), r=carry(r_c, R), theta=carry(th_c, TH),
+        eta=carry(eta_c, ETA) if ETA else (_whole(state.eta, e) if stack else ()),
         failed=failed, t_failed=t_failed, status=status, violated=violated, t_violated=t_violated, **new,
     )
     return nxt, rec

@@ -84,6 +84,23 @@ class FuzzyBasis:
         """S = Φ^T Φ = Σ_l φ_l² ∈ (0, 1]; X: inputs along ``dim`` -> that dim removed."""
         return self.S_cols(X.movedim(dim, 0).unbind(0))
 
+    def phi_cols(self, cols: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        """The N firing strengths φ_l(X) of eq. (74), rule by rule, from the d inputs as separate tensors.
+
+        φ_l = e_l / Σ e_l' with e_l = exp(L_l - max L) (a softmax, elementwise as in `S_cols`).
+        """
+        L = self.logit_rows(cols)
+        m = L[0]
+        for Ll in L[1:]:
+            m = torch.maximum(m, Ll)
+        m = m.detach()
+        e = [torch.exp(Ll - m) for Ll in L]
+        tot = e[0]
+        for el in e[1:]:
+            tot = tot + el
+        inv = 1.0 / tot
+        return [el * inv for el in e]
+
     def S_cols(self, cols: Sequence[torch.Tensor]) -> torch.Tensor:
         """S from the d inputs given as separate, broadcastable tensors (shape: their broadcast).
 

@@ -8,6 +8,7 @@ runs P gain candidates side by side on the same noise (common random numbers).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, fields
@@ -22,6 +23,10 @@ from .signals import Signal
 __all__ = ["Gains", "default_zeta_m"]
 
 _CHANNEL_FIELDS = ("c", "a", "gamma", "sigma")
+#: The controller variants' parameters (cfc_torch.variants): per channel, or one per candidate.
+_VARIANT_CHANNEL = ("Gamma", "ell")
+_VARIANT_SCALAR = ("k_I",)
+_NUMERIC = ("c", "a", "gamma", "sigma", "zeta", "zeta_m", "k_I", "Gamma", "ell")
 
 
 def default_zeta_m(zeta: torch.Tensor) -> torch.Tensor:
@@ -69,6 +74,13 @@ class Gains:
         kb: the barrier bounds kb_i(t) of this design (SPEC §3, §9: design functions, not the
             plant's kc_i), replacing the scenario's; ``None`` keeps the scenario's. A population
             of bounds (offset (P, n)) goes with a population of gains.
+        k_I: integral gain of `cfc_torch.IntegralAction`, shape () or (P,); None without it.
+        Gamma: weight-vector adaptation gains Γ_i of `cfc_torch.WeightVectorFuzzy`, shape (n,)
+            or (P, n); None without it.
+        ell: observer gains ℓ_i of `cfc_torch.DisturbanceObserver`, shape (n,) or (P, n); None
+            without it.
+        The last three belong to a controller variant (`ControllerOptions.variant`): simulate
+        refuses gains that lack the parameters of the scenario's variant, or carry another's.
 
     Scalars given for a per-channel field are broadcast to every channel by
     :meth:`broadcast`; validation (finite, > 0) happens at construction.
@@ -81,6 +93,9 @@ class Gains:
     zeta: torch.Tensor
     zeta_m: torch.Tensor | None = None
     kb: BarrierBounds | None = None
+    k_I: torch.Tensor | None = None
+    Gamma: torch.Tensor | None = None
+    ell: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.kb is not None and not isinstance(self.kb, BarrierBounds):
@@ -102,12 +117,11 @@ class Gains:
                         f"Gains.{f.name} = {t.tolist()} has entries <= 0; the laws need every gain > 0 "
                         "(the theory, eqs. 65-66, asks c_i > 3/2 and a_i, γ_i, σ_i, ζ > 0)"
                     )
-        for name in _CHANNEL_FIELDS:
-            if getattr(self, name).dim() > 2:
-                raise GainsError(
-                    f"Gains.{name} has shape {tuple(getattr(self, name).shape)}; expected (n,) or (P, n)"
-                )
-        for name in ("zeta", "zeta_m"):
+        for name in _CHANNEL_FIELDS + _VARIANT_CHANNEL:
+            t = getattr(self, name)
+            if t is not None and t.dim() > 2:
+                raise GainsError(f"Gains.{name} has shape {tuple(t.shape)}; expected (n,) or (P, n)")
+        for name in ("zeta", "zeta_m") + _VARIANT_SCALAR:
             t = getattr(self, name)
             if t is not None and t.dim() > 1:
                 raise GainsError(f"Gains.{name} has shape {tuple(t.shape)}; expected () or (P,)")
@@ -116,8 +130,9 @@ class Gains:
     @property
     def population(self) -> int | None:
         """P if any field carries a population dimension, else None."""
-        sizes = {getattr(self, n).shape[0] for n in _CHANNEL_FIELDS if getattr(self, n).dim() == 2}
-        sizes |= {t.shape[0] for t in (self.zeta, self.zeta_m) if t is not None and t.dim() == 1}
+        sizes = {getattr(self, n).shape[0] for n in _CHANNEL_FIELDS + _VARIANT_CHANNEL
+                 if getattr(self, n) is not None and getattr(self, n).dim() == 2}
+        sizes |= {t.shape[0] for t in (self.zeta, self.zeta_m, self.k_I) if t is not None and t.dim() == 1}
         if self.kb is not None and self.kb.population is not None:
             sizes.add(self.kb.population)
         if len(sizes) > 1:
@@ -146,6 +161,36 @@ class Gains:
         out.append(zeta_m.reshape(-1, 1).expand(p, 1))
         return tuple(out)
 
+    def variant_fields(self) -> tuple[str, ...]:
+        """The controller-variant parameters these gains carry (k_I, Gamma, ell that are not None)."""
+        return tuple(name for name in _VARIANT_SCALAR + _VARIANT_CHANNEL if getattr(self, name) is not None)
+
+    def broadcast_variant(self, layout: list[tuple[str, int]], n: int, *, dtype: torch.dtype,
+                          device: torch.device | str) -> torch.Tensor:
+        """The variant parameters named in ``layout`` [(field, rows)] as one (rows, P') tensor.
+
+        A per-channel field gives n rows (a scalar is broadcast to every channel), a scalar
+        field one. Differentiable. Raises GainsError for a missing field.
+        """
+        p = self.population or 1
+        rows = []
+        for name, count in layout:
+            t = getattr(self, name)
+            if t is None:
+                raise GainsError(f"Gains.{name} is None, but the scenario's controller variant needs it; pass "
+                                 f"Gains(..., {name}=...) (see cfc_torch.variants for its meaning and a start value)")
+            t = t.to(dtype=dtype, device=device)
+            if count == 1:
+                rows.append(t.reshape(-1, 1).expand(p, 1))
+                continue
+            if (t.dim() == 2 or t.numel() > 1) and t.shape[-1] != n:
+                raise GainsError(f"Gains.{name} has {t.shape[-1]} channels, but the scenario has n = {n}; give {n} "
+                                 "values or a scalar")
+            rows.append(t.reshape(-1, t.shape[-1] if t.dim() else 1).expand(p, n))
+        if not rows:
+            return torch.zeros(0, p, dtype=dtype, device=device)
+        return torch.cat(rows, dim=1).t()
+
     def select(self, index: int) -> Gains:
         """The index-th candidate of a population, as Gains without a population dimension."""
         if self.population is None:
@@ -157,7 +202,8 @@ class Gains:
                 kw["kb"] = t.select(index) if t is not None and t.population is not None else t
             elif t is None:
                 kw[f.name] = None
-            elif (f.name in _CHANNEL_FIELDS and t.dim() == 2) or (f.name in ("zeta", "zeta_m") and t.dim() == 1):
+            elif ((f.name in _CHANNEL_FIELDS + _VARIANT_CHANNEL and t.dim() == 2)
+                  or (f.name in ("zeta", "zeta_m") + _VARIANT_SCALAR and t.dim() == 1)):
                 kw[f.name] = t[index]
             else:
                 kw[f.name] = t
@@ -186,6 +232,14 @@ class Gains:
                     for g in candidates
                 ]
             )
+        for name in _VARIANT_SCALAR + _VARIANT_CHANNEL:
+            have = [getattr(g, name) is not None for g in candidates]
+            if any(have) and not all(have):
+                raise GainsError(f"Gains.stack: some candidates carry {name} and others do not; candidates of one "
+                                 "population share one controller variant")
+            if all(have):
+                shape = (n,) if name in _VARIANT_CHANNEL else ()
+                kw[name] = torch.stack([getattr(g, name).to(torch.float64).expand(shape) for g in candidates])
         own = [g.kb is not None for g in candidates]
         if all(own):
             kw["kb"] = BarrierBounds.stack([g.kb for g in candidates])
@@ -201,16 +255,19 @@ class Gains:
         """These gains with other barrier bounds (a BarrierBounds, a sum of sines, or None)."""
         if kb is not None and not isinstance(kb, BarrierBounds):
             kb = BarrierBounds.from_signal(kb)
-        return Gains(**{f.name: getattr(self, f.name) for f in fields(self) if f.name != "kb"}, kb=kb)
+        return dataclasses.replace(self, kb=kb)
 
     # ------------------------------------------------------------------ I/O
     def to_dict(self) -> dict[str, Any]:
-        """Plain-Python dict with keys c, a, gamma, sigma, zeta, zeta_m (zeta_m may be None) and,
-        when the design has its own barrier bounds, kb (a table in the form of TOML's [scenario.kb])."""
+        """Plain-Python dict with keys c, a, gamma, sigma, zeta, zeta_m (zeta_m may be None), kb
+        when the design has its own barrier bounds (a table in the form of TOML's [scenario.kb]),
+        and the controller variant's parameters (k_I, Gamma, ell) that are set."""
         out = {
             f.name: (None if getattr(self, f.name) is None else getattr(self, f.name).detach().cpu().tolist())
-            for f in fields(self) if f.name != "kb"
+            for f in fields(self) if f.name not in ("kb",) + _VARIANT_SCALAR + _VARIANT_CHANNEL
         }
+        for name in self.variant_fields():
+            out[name] = getattr(self, name).detach().cpu().tolist()
         if self.kb is not None:
             out["kb"] = self.kb.to_dict()
         return out
@@ -223,16 +280,18 @@ class Gains:
         missing = [k for k in ("c", "a", "gamma", "sigma", "zeta") if k not in data]
         if missing:
             raise GainsError(f"gains dict lacks keys {missing}; it needs c, a, gamma, sigma, zeta (zeta_m optional)")
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        unknown = sorted(set(data) - {f.name for f in fields(cls)} - {"controller"})
         if unknown:
-            raise GainsError(f"gains dict has unknown keys {unknown}; allowed: c, a, gamma, sigma, zeta, zeta_m, kb")
-        for key in ("c", "a", "gamma", "sigma", "zeta", "zeta_m"):
+            raise GainsError(f"gains dict has unknown keys {unknown}; allowed: c, a, gamma, sigma, zeta, zeta_m, kb, "
+                             "k_I, Gamma, ell, controller")
+        for key in _NUMERIC:
             value = data.get(key)
-            if not (_numeric_tree(value) or (key == "zeta_m" and value is None)):
+            optional = key in ("zeta_m",) + _VARIANT_SCALAR + _VARIANT_CHANNEL
+            if not (_numeric_tree(value) or (optional and value is None)):
                 raise GainsError(f"gains {key} = {value!r}; give a number or a non-empty list of numbers (a list of "
                                  "lists for a population)" + (", or null (tied to zeta)" if key == "zeta_m" else ""))
         kb = data.get("kb")
-        gains = cls(**{k: data.get(k) for k in ("c", "a", "gamma", "sigma", "zeta", "zeta_m")})
+        gains = cls(**{k: data.get(k) for k in _NUMERIC})
         if kb is None:
             return gains
         n = gains.c.shape[-1] if gains.c.dim() else None

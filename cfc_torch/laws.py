@@ -17,6 +17,7 @@ so the channels are evaluated in order: ẇ_i needs α_{i-1}.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -24,6 +25,7 @@ import torch
 from ._errors import ScenarioError
 from .filters import CommandFilter
 from .fuzzy import FuzzyBasis
+from .variants import ChannelTerms, ControllerVariant
 
 __all__ = ["ControllerOptions", "LawsOutput", "LawRows", "control_laws", "law_rows"]
 
@@ -39,13 +41,22 @@ class ControllerOptions:
             (40), (54); False holds r_i ≡ 0 (ṙ_i = 0, so ξ_i = z_i): filtered backstepping
             without compensation, the comparison design of the paper's section V.A. The
             scenario's initial r must then be 0 (Scenario checks it).
+        variant: None (default) for the paper's structure, or a controller variant of the same
+            family (`cfc_torch.variants`: IntegralAction, WeightVectorFuzzy, DisturbanceObserver),
+            an explicit departure from the paper whose parameters are fields of `Gains`.
     """
 
     kb_rate_sign: float = 1.0
     m_hat: float = 1.0
     compensation: bool = True
+    variant: ControllerVariant | None = None
 
     def __post_init__(self) -> None:
+        if self.variant is not None and not isinstance(self.variant, ControllerVariant):
+            raise ScenarioError(
+                f"ControllerOptions.variant = {self.variant!r}; give None (the paper's structure) or a controller "
+                "variant, e.g. cfc_torch.IntegralAction()"
+            )
         if self.kb_rate_sign not in (1.0, -1.0):
             raise ScenarioError(
                 f"ControllerOptions.kb_rate_sign = {self.kb_rate_sign!r}; use +1 (derived, default) or -1 (printed paper)"
@@ -80,6 +91,7 @@ class LawRows(NamedTuple):
     r_dot: list[torch.Tensor]
     theta_dot: list[torch.Tensor]
     barrier_ok: torch.Tensor
+    eta_dot: list[torch.Tensor]  # the variant's state derivatives (empty for the paper's structure)
 
 
 def control_laws(
@@ -142,18 +154,26 @@ def law_rows(
     command_filter: CommandFilter,
     fuzzy: FuzzyBasis,
     options: ControllerOptions,
+    eta: Sequence[torch.Tensor] = (),
+    variant_params: Sequence[torch.Tensor] = (),
 ) -> LawRows:
     """`control_laws` with every channel a separate tensor (what the step uses).
 
     x, r, theta, kb, kb_dot: n tensors each; w, z2: n-1 (filters 2..n); gains: (c, a, gamma,
     sigma) as n tensors each, then zeta, zeta_m. Every tensor broadcasts to the batch B.
+    eta, variant_params: the rows of the controller variant's state and parameters
+    (`options.variant`; empty for the paper's structure).
     Channel by channel and elementwise, with no stack and no reduction over a channel axis:
     under torch.compile the step then fuses into one loop over the paths (see `step`).
     """
     c, a, gamma, sigma, zeta, zeta_m = gains
     n = len(x)
+    variant = options.variant
+    eta, variant_params = list(eta), list(variant_params)
+    drop_norm = variant is not None and variant.replaces_norm_term
     w_full = [xd, *w]  # w_1 = x_d (14)
     xi, K, alphas, wdots, r_dot, theta_dot = [], [], [], [], [], []
+    chans: list[ChannelTerms] = []
     barrier_ok = None
     for i in range(n):
         z_i = x[i] - w_full[i]
@@ -176,12 +196,23 @@ def law_rows(
             wdot_i = xd_dot
         else:
             wdot_i = command_filter.derivative(w[i - 1], z2[i - 1], alphas[i - 1], zeta, zeta_m)
-        S_i = fuzzy.S_cols([x[i], w_full[i], wdot_i, xi_i])
-        alpha_i = common - 0.5 * theta[i] * xi2 * xi_i / Ks_i * inv_a2 * S_i  # θ̂ ξ³ S / (2 a² K)
+        fuzzy_in = (x[i], w_full[i], wdot_i, xi_i)
+        if drop_norm:  # the variant's approximator takes the norm term's place; θ̂_i is held
+            alpha_i = common
+            theta_dot.append(torch.zeros_like(theta[i]))
+        else:
+            S_i = fuzzy.S_cols(fuzzy_in)
+            alpha_i = common - 0.5 * theta[i] * xi2 * xi_i / Ks_i * inv_a2 * S_i  # θ̂ ξ³ S / (2 a² K)
+            # (27), (41), (55): adaptation with σ-modification.
+            theta_dot.append(gamma[i] * (xi2 * xi2 * xi2) * S_i * 0.5 * inv_a2 / (Ks_i * Ks_i) - sigma[i] * theta[i])
         # ẋ_d in (25); the (1/4) ξ_i K_i term of (39), (53)
         alpha_i = alpha_i + wdot_i if i == 0 else alpha_i - 0.25 * xi_i * Ks_i
-        # (27), (41), (55): adaptation with σ-modification.
-        theta_dot.append(gamma[i] * (xi2 * xi2 * xi2) * S_i * 0.5 * inv_a2 / (Ks_i * Ks_i) - sigma[i] * theta[i])
+        if variant is not None:
+            ch = ChannelTerms(x=x[i], z=z_i, xi=xi_i, K=Ks_i, kb=kb[i], wdot=wdot_i, fuzzy_in=fuzzy_in)
+            chans.append(ch)
+            extra = variant.alpha_term(i, ch, eta, variant_params, fuzzy)
+            if extra is not None:
+                alpha_i = alpha_i + extra
         xi.append(xi_i)
         K.append(K_i)
         alphas.append(alpha_i)
@@ -194,5 +225,10 @@ def law_rows(
         for i in range(n - 1):
             r_dot.append((w_full[i + 1] - alphas[i] + r[i + 1]) - c[i] * r[i])
         r_dot.append(-c[n - 1] * r[n - 1])
+    eta_dot: list[torch.Tensor] = []
+    if variant is not None:
+        chain = [*x[1:], alphas[n - 1]]  # b_i: x_{i+1}, and m̂ v in the last channel
+        eta_dot = variant.rates(chans, eta, variant_params, sigma, chain, fuzzy)
     return LawRows(xi=xi, K=K, alpha=alphas, v=v, wdot=wdots, r_dot=r_dot, theta_dot=theta_dot,
-                   barrier_ok=barrier_ok)
+                   barrier_ok=barrier_ok, eta_dot=eta_dot)
+

@@ -112,7 +112,10 @@ class Result:
     t_failed                        ([P], M)          time of failure (inf if none)
     violated                        ([P], M) bool     some |x_i| >= kc_i(t_k), or failed
     t_violated                      ([P], M)          first such time (inf if none)
+    eta                             (T', [P], M, m)   the controller variant's state (m = 0 for the
+                                                      paper's structure; cfc_torch.variants)
     int_e2, int_e2_late             ([P], M)          ∫ e² dt over [0, T] and over [T/2, T]
+    int_e_late                      ([P], M)          ∫ e dt over [T/2, T] (see mean_e_late)
     int_u2, int_v2                  ([P], M)          ∫ u² dt, ∫ v² dt
     barrier_x                       ([P], M)          ∫ Σ_i relu(|x_i|/kc_i - q0)² dt
     barrier_xi                      ([P], M)          the same for |ξ_i|/kb_i
@@ -151,6 +154,7 @@ class Result:
     t_violated: torch.Tensor
     int_e2: torch.Tensor
     int_e2_late: torch.Tensor
+    int_e_late: torch.Tensor
     int_u2: torch.Tensor
     int_v2: torch.Tensor
     barrier_x: torch.Tensor
@@ -170,11 +174,26 @@ class Result:
     warnings: tuple[str, ...] = ()
     engine: EngineInfo = field(default_factory=lambda: EngineInfo(kind=EngineKind.EAGER))
     final_state: Any = field(default=None, repr=False)
+    eta: torch.Tensor | None = None
 
     @property
     def late_duration(self) -> float:
         """Length of the late window [T/2, T] as integrated (index steps//2 .. steps-1)."""
         return (self.steps - self.steps // 2) * self.dt
+
+    @property
+    def mean_e_late(self) -> torch.Tensor:
+        """Per path, the time mean of e over [T/2, T]: ∫ e dt / (T/2), shape ([P], M). The bias of
+        the tracking error (differentiable)."""
+        return self.int_e_late / self.late_duration
+
+    @property
+    def sd_e_late(self) -> torch.Tensor:
+        """Per path, the standard deviation of e over time in [T/2, T]: sqrt(mean e² − (mean e)²),
+        shape ([P], M); rms_e_late² = mean_e_late² + sd_e_late² path by path (differentiable)."""
+        Tl = self.late_duration
+        var = self.int_e2_late / Tl - self.mean_e_late**2
+        return torch.sqrt(torch.clamp(var, min=torch.finfo(var.dtype).tiny))
 
     @property
     def population(self) -> int | None:
@@ -200,7 +219,8 @@ class Result:
         Keys: paths; tracked_paths (paths that did not fail); rms_e = sqrt(mean ∫e² dt / T),
         rms_e_late over [T/2, T], rms_u, rms_v likewise, each a mean over the tracked paths (a
         failed path's integrals stop at its failure, which would flatter it; NaN when every path
-        failed); max_abs_e, max_abs_u, max_abs_v (max over paths); violations, violation_fraction
+        failed); mean_e_late, the mean of e over [T/2, T] and the tracked paths (the bias), and
+        sd_e_late = sqrt(rms_e_late² − mean_e_late²), the spread about it (over paths and time); max_abs_e, max_abs_u, max_abs_v (max over paths); violations, violation_fraction
         and violation_upper (its one-sided Clopper-Pearson bound at ``confidence``);
         failed_fraction; stopped ({PathStatus name: paths}, the failed ones by reason); peak_x,
         peak_xi (n floats, max over paths); with the Brownian bridge, bridge_expected_extra = Σ
@@ -225,11 +245,15 @@ class Result:
         T = self.steps * self.dt
         k, m = int(viol.sum()), viol.numel()
         status = sel(self.status)
+        rms_late = rms(self.int_e2_late, self.late_duration)
+        mean_late = float(sel(self.int_e_late)[ok].mean()) / self.late_duration if bool(ok.any()) else math.nan
         out = {
             "paths": m,
             "tracked_paths": int(ok.sum()),
             "rms_e": rms(self.int_e2, T),
-            "rms_e_late": rms(self.int_e2_late, self.late_duration),
+            "rms_e_late": rms_late,
+            "mean_e_late": mean_late,
+            "sd_e_late": math.sqrt(max(rms_late**2 - mean_late**2, 0.0)) if bool(ok.any()) else math.nan,
             "max_abs_e": float(sel(self.max_abs_e).max()),
             "violations": k,
             "violation_fraction": k / m,

@@ -17,6 +17,7 @@ from .gains import Gains
 from .laws import ControllerOptions
 from .plant import Plant
 from .signals import Signal
+from .variants import ControllerVariant
 
 __all__ = ["Scenario", "InitialState"]
 
@@ -121,15 +122,20 @@ class Scenario:
         return self.plant.n
 
     def with_controller(self, *, command_filter: CommandFilter | None = None,
-                        options: ControllerOptions | None = None) -> Scenario:
-        """This scenario with another command filter and/or controller options (a design variant).
+                        options: ControllerOptions | None = None,
+                        variant: ControllerVariant | None | str = "keep") -> Scenario:
+        """This scenario with another command filter, controller options and/or controller variant.
 
-        With ``options.compensation = False`` the compensation signals are held at r ≡ 0, so
-        the initial r is set to 0 as well (the paper's comparison design, section V.A); every
-        other field is kept.
+        ``variant``: a controller variant (`cfc_torch.variants`, e.g. IntegralAction()), None for
+        the paper's structure, or "keep" (default) for the options' own. With
+        ``options.compensation = False`` the compensation signals are held at r ≡ 0, so the
+        initial r is set to 0 as well (the paper's comparison design, section V.A); every other
+        field is kept.
         """
         command_filter = self.command_filter if command_filter is None else command_filter
         options = self.options if options is None else options
+        if not (isinstance(variant, str) and variant == "keep"):
+            options = dataclasses.replace(options, variant=variant)
         initial = self.initial
         if not options.compensation:
             initial = dataclasses.replace(initial, r=torch.zeros(self.n, dtype=torch.float64))

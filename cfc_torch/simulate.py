@@ -12,7 +12,7 @@ import torch.utils.checkpoint
 from ._errors import GainsError, NoiseError, ScenarioError
 from ._step import SIG_COLUMNS, LoopState, Record, StepConfig, step
 from ._adjoint import auto_segment, rollout_with_adjoint
-from ._engine import eager_twin, get_engine, pack_gains, pack_state, unpack_state
+from ._engine import eager_twin, get_engine, pack_gains, pack_state, state_layout, unpack_state
 from .barrier import BarrierBounds
 from .gains import Gains
 from .noise import BLOCK, NoiseStream
@@ -88,7 +88,32 @@ def _check_barrier_design(sc: Scenario, gains: Gains, t_final: float) -> list[st
     return reasons
 
 
-def _initial_state(sc: Scenario, P: int, M: int, dtype, device) -> LoopState:
+def _check_variant(sc: Scenario, gains: Gains) -> list[tuple[str, int]]:
+    """The variant parameters' layout [(field, rows)]; GainsError where gains and variant disagree."""
+    variant = sc.options.variant
+    layout = [] if variant is None else variant.param_rows(sc.n)
+    needed = {name for name, _ in layout}
+    extra = [name for name in gains.variant_fields() if name not in needed]
+    if extra:
+        what = "the paper's structure" if variant is None else f"the {variant.name} variant"
+        raise GainsError(
+            f"Gains.{extra[0]} is set, but the scenario's controller is {what}, which has no such parameter; select "
+            "the variant these gains belong to (scenario.with_controller(variant=...); for a gains file, "
+            "cfc_torch.load_design(text).scenario(scenario)), or drop the field"
+        )
+    missing = [name for name in needed if getattr(gains, name) is None]
+    if missing:
+        start = {p.name: p.start for p in variant.parameters}
+        raise GainsError(
+            f"Gains.{missing[0]} is None, but the scenario's {variant.name} variant needs it; pass Gains(..., "
+            f"{missing[0]}=...) (e.g. {start[missing[0]]:g}, the tuner's start) or variant.with_defaults(gains)"
+        )
+    return layout
+
+
+def _initial_state(sc: Scenario, P: int, M: int, dtype, device, variant_params: torch.Tensor | None = None) -> LoopState:
+    """The carry at t = 0; variant_params (g, P, 1), the variant's parameters, give its initial
+    state where it depends on them (None: the scenario has no variant)."""
     n = sc.n
     ini = sc.initial
 
@@ -99,10 +124,20 @@ def _initial_state(sc: Scenario, P: int, M: int, dtype, device) -> LoopState:
     inf = torch.full((P, M), math.inf, dtype=dtype, device=device)
     false = torch.zeros(P, M, dtype=torch.bool, device=device)
     zn = torch.zeros(n, P, M, dtype=dtype, device=device)
+    variant = sc.options.variant
+    if variant is None:
+        eta = torch.zeros(0, P, M, dtype=dtype, device=device)
+    else:
+        params, at = {}, 0
+        for name, rows in variant.param_rows(n):
+            params[name] = variant_params[at : at + rows, :, 0].t()  # (P, rows)
+            at += rows
+        eta0 = variant.initial_state(n, sc.fuzzy.rules, ini.x, params)  # (m, P), may carry gradients
+        eta = eta0.to(dtype=dtype, device=device)[:, :, None].expand(-1, P, M).clone()
     return LoopState(
-        x=rep(ini.x), w=rep(ini.w), z2=rep(ini.zeta2), r=rep(ini.r), theta=rep(ini.theta),
+        x=rep(ini.x), w=rep(ini.w), z2=rep(ini.zeta2), r=rep(ini.r), theta=rep(ini.theta), eta=eta,
         failed=false, t_failed=inf, status=zeros.clone(), violated=false.clone(), t_violated=inf.clone(),
-        int_e2=zeros, int_e2_late=zeros.clone(), int_u2=zeros.clone(), int_v2=zeros.clone(),
+        int_e2=zeros, int_e2_late=zeros.clone(), int_e_late=zeros.clone(), int_u2=zeros.clone(), int_v2=zeros.clone(),
         barrier_x=zeros.clone(), barrier_xi=zeros.clone(), max_abs_e=zeros.clone(), max_abs_u=zeros.clone(),
         max_abs_v=zeros.clone(), log_survival=zeros.clone(), peak_x=zn, peak_xi=zn.clone(),
         min_margin_x=torch.full_like(zn, math.inf), min_margin_xi=torch.full_like(zn, math.inf),
@@ -240,15 +275,17 @@ def simulate(
         sc.plant.check(sc.initial.x.to(dtype=dtype, device=device)[None].expand(2, sc.n).clone())
 
     P = gains.population
+    layout = _check_variant(sc, gains)
     c_, a_, gam_, sig_, zeta_, zeta_m_ = gains.broadcast(sc.n, dtype=dtype, device=device)
     Pn = 1 if P is None else P
     basis, kb_off, kb_amp = _barrier_design(sc, gains, Pn, dtype, device)
-    # (n, P, 1) x4, (P, 1) x2, then the barrier bounds (n, P, 1) and (n·K, P, 1)
-    g = (*(t.t().unsqueeze(-1) for t in (c_, a_, gam_, sig_)), zeta_, zeta_m_, kb_off, kb_amp)
+    var = gains.broadcast_variant(layout, sc.n, dtype=dtype, device=device).unsqueeze(-1)  # (g, P, 1)
+    # (n, P, 1) x4, (P, 1) x2, the barrier bounds (n, P, 1) and (n·K, P, 1), the variant's (g, P, 1)
+    g = (*(t.t().unsqueeze(-1) for t in (c_, a_, gam_, sig_)), zeta_, zeta_m_, kb_off, kb_amp, var)
     cfg = StepConfig(scenario=sc, dt=float(dt), barrier_onset=float(barrier_onset), state_limit=float(state_limit),
                      brownian_bridge=bool(brownian_bridge))
     sig = _signals(sc, steps, dt, basis, dtype, device)
-    state = _initial_state(sc, Pn, M, dtype, device)
+    state = _initial_state(sc, Pn, M, dtype, device, var)
 
     need_grad = torch.is_grad_enabled() and any(t.requires_grad for t in g)
     engine = EngineInfo(kind=EngineKind.EAGER)
@@ -276,7 +313,7 @@ def simulate(
         return tensor if P is not None else tensor.squeeze(0)
 
     traj = {}
-    for name in ("x", "xi", "r", "theta", "w", "v", "u"):
+    for name in ("x", "xi", "r", "theta", "w", "v", "u", "eta"):
         if record_every is None:
             traj[name] = None
         else:
@@ -292,7 +329,7 @@ def simulate(
         **traj,
         status=out(state.status).to(torch.int64), failed=out(state.failed), t_failed=out(state.t_failed),
         violated=out(state.violated), t_violated=out(state.t_violated), int_e2=out(state.int_e2),
-        int_e2_late=out(state.int_e2_late), int_u2=out(state.int_u2), int_v2=out(state.int_v2), barrier_x=out(state.barrier_x),
+        int_e2_late=out(state.int_e2_late), int_e_late=out(state.int_e_late), int_u2=out(state.int_u2), int_v2=out(state.int_v2), barrier_x=out(state.barrier_x),
         barrier_xi=out(state.barrier_xi), max_abs_e=out(state.max_abs_e), max_abs_u=out(state.max_abs_u),
         max_abs_v=out(state.max_abs_v), peak_x=out(state.peak_x), peak_xi=out(state.peak_xi),
         min_margin_x=out(state.min_margin_x), min_margin_xi=out(state.min_margin_xi), bridge_crossing=bridge,
@@ -337,7 +374,7 @@ def _rollout(eng, engine: EngineInfo, state: LoopState, sig, g, cfg: StepConfig,
                         rec_rows.append(j)
                     else:
                         S, Bm = eng.forward(S, Bm, sig[j], eps[j - k], G)
-        return unpack_state(S, Bm, cfg.scenario.n), recs, rec_rows, engine
+        return unpack_state(S, Bm, *state_layout(cfg)), recs, rec_rows, engine
     seg = checkpoint_every or BLOCK
     for k in range(0, steps, seg):
         k1 = min(steps, k + seg)

@@ -58,7 +58,7 @@ def test_seed_roles_are_disjoint_for_all_run_seeds():
 
 
 def test_counts_match_simulate_and_population_matches_single(ex1):
-    s = VerificationSettings(paths=40, batch=20, t_final=0.25, seed=2)
+    s = VerificationSettings(paths=40, batch=20, t_final=0.25, seed=2, precision="exact")  # float64 sums
     pop = verify_population(ex1, [ex1.paper_gains, SAFE], s)
     single = verify(ex1, ex1.paper_gains, s)
     assert pop[0].violations == single.violations and pop[0].paths == single.paths == 40
@@ -150,7 +150,7 @@ def test_tail_exceedance_rejects_bad_input():
 
 
 def test_report_tail_and_worst_ratios(ex1):
-    s = VerificationSettings(paths=200, batch=100, t_final=0.5, seed=3)
+    s = VerificationSettings(paths=200, batch=100, t_final=0.5, seed=3, precision="exact")
     rep = verify(ex1, SAFE, s)
     res = [cfc_torch.simulate(ex1, SAFE, t_final=0.5, n_paths=100, seed=x, record_every=None) for x in rep.seeds]
     worst = sorted((max(a, b) for r in res for a, b in zip(r.peak_x.max(-1).values.tolist(),
@@ -165,7 +165,7 @@ def test_report_tail_and_worst_ratios(ex1):
 def test_tracking_metrics_exclude_failed_paths(ex2):
     # Printed example 2: every path crosses a barrier within ~5 s; the tracking means are over the
     # paths that did not fail (none here): None, not the 0 of integrals that stopped early.
-    s = VerificationSettings(paths=20, batch=20, t_final=6.0, allow_infeasible=True)
+    s = VerificationSettings(paths=20, batch=20, t_final=6.0, allow_infeasible=True, precision="exact")
     rep = verify(ex2, ex2.paper_gains, s)
     assert rep.failed == 20 and rep.metrics["tracked_paths"] == 0
     assert rep.metrics["rms_e"] is None and rep.metrics["rms_e_late"] is None

@@ -3,11 +3,18 @@
 A check runs candidates on the *check* batch (noise seeds of the "check" role, the
 verification horizon, the same paths every time, so checks compare candidates on common
 noise; tuning.seeds keeps them apart from the held-out verification seeds). A candidate
-*passes* when the scenario raised no warning and the estimated probability that a path
-violates (cfc_torch.tail_exceedance of the per-path worst ratios, violating paths included)
-is at most `TunerSettings.check_tail_level`; without a level, or on checks under 100 paths
-(no estimate), when no check path violates. Passing beats failing; among passing candidates
-the lower performance score (tracking + effort) wins; among failing ones the smaller risk.
+*passes* when the scenario raised no warning and its estimated violation probability p̂ (the
+report's tail_probability, from the per-path worst ratios, violating paths included) says a
+claim would survive:
+
+- with `TunerSettings.claim_power` (default 0.95, `ClaimRule`): when the predicted probability
+  that a held-out verification of the configured size passes, at p̂ spread by the estimator's
+  measured scatter, is at least the power (for 12,000 paths at 1e-3 and 95 %: p̂ ≲ 2e-4);
+- without it, when p̂ <= `TunerSettings.check_tail_level`, and without that level too, or on
+  checks under 100 paths (no estimate), when no check path violates.
+
+Passing beats failing; among passing candidates the lower performance score (tracking +
+effort) wins; among failing ones the smaller risk.
 """
 
 from __future__ import annotations
@@ -16,13 +23,16 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+import numpy
+
 from cfc_torch import Gains, Scenario
+from cfc_torch.stats import TAIL_LOG10_SPREAD, max_violations, pass_probability_at_rate
 
 from .cost import CostWeights
 from .settings import TunerSettings
 from .verify import VerificationReport, VerificationSettings, verify_population
 
-__all__ = ["CheckEntry", "better", "check_candidates", "check_entries", "check_entry", "choose_start", "report_score"]
+__all__ = ["CheckEntry", "ClaimRule", "better", "check_candidates", "check_entries", "check_entry", "choose_start", "report_score"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -38,6 +48,8 @@ class CheckEntry:
         tail: the estimated violation probability (None under 100 paths).
         cvar: the CVaR of the per-path worst ratio at the risk constraint's β (None unless asked).
         first_violation_s: the earliest violation time (None if none).
+        power: under a claim rule, the predicted probability that the held-out verification
+            passes (`ClaimRule.predicted`); None otherwise.
     """
 
     passed: bool
@@ -49,6 +61,7 @@ class CheckEntry:
     tail: float | None = None
     cvar: float | None = None
     first_violation_s: float | None = None
+    power: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -88,23 +101,75 @@ def check_candidates(scenario: Scenario, candidates: list[Gains], *, settings: T
     return verify_population(scenario, candidates, vs)
 
 
-def check_entry(report: VerificationReport, weights: CostWeights, tail_level: float | None = None) -> CheckEntry:
-    """One check's entry under the pass rule (module docstring) at `tail_level`."""
+@dataclass(frozen=True, kw_only=True)
+class ClaimRule:
+    """Pass a check when a held-out verification of the configured size is predicted to pass.
+
+    Attributes:
+        power: the least predicted pass probability (`TunerSettings.claim_power`).
+        paths, level, confidence: the held-out verification the claim will face.
+        spread: the estimator's scatter, the standard deviation of log10(estimate / truth)
+            over check batches (cfc_torch.stats.TAIL_LOG10_SPREAD, measured by
+            benchmarks/risk_calibration.py).
+    """
+
+    power: float
+    paths: int
+    level: float
+    confidence: float
+    spread: float = TAIL_LOG10_SPREAD
+
+    def predicted(self, tail: float) -> float:
+        """E[P(the verification passes | rate p)] for p = tail · 10^(spread·Z), Z standard normal
+        (Gauss-Hermite quadrature, 20 nodes): the pass probability with the estimate's uncertainty."""
+        if tail <= 0.0:
+            return 1.0
+        total = 0.0
+        for z, w in _HERMITE:
+            p = min(1.0, tail * 10.0 ** (self.spread * math.sqrt(2.0) * z))
+            total += w * pass_probability_at_rate(p, self.paths, self.level, self.confidence)
+        return total / math.sqrt(math.pi)
+
+    @classmethod
+    def of(cls, settings: TunerSettings, verification: VerificationSettings) -> ClaimRule | None:
+        """The rule of a tuning run: None without settings.claim_power, and None when the configured
+        verification cannot pass at all (too few paths for its level: cfc_torch.paths_needed), where
+        the check_tail_level rule decides instead."""
+        if settings.claim_power is None or max_violations(verification.paths, verification.level,
+                                                           verification.confidence) < 0:
+            return None
+        return cls(power=settings.claim_power, paths=verification.paths, level=verification.level,
+                   confidence=verification.confidence)
+
+
+# Gauss-Hermite nodes and weights (∫ e^{-x²} f(x) dx ≈ Σ w f(x)), 20 points, from numpy's hermgauss.
+_HERMITE = tuple(zip(*(a.tolist() for a in numpy.polynomial.hermite.hermgauss(20)), strict=True))
+
+
+def check_entry(report: VerificationReport, weights: CostWeights, tail_level: float | None = None,
+                claim: ClaimRule | None = None) -> CheckEntry:
+    """One check's entry under the pass rule (module docstring): `claim` if given, else `tail_level`."""
     tail = report.tail_probability
-    ok = report.violations == 0 if tail_level is None or tail is None else tail <= tail_level
+    power = None
+    if claim is not None and tail is not None:
+        power = claim.predicted(tail)
+        ok = power >= claim.power
+    else:
+        ok = report.violations == 0 if tail_level is None or tail is None else tail <= tail_level
     return CheckEntry(
         passed=ok and not report.warnings, violations=report.violations, paths=report.paths,
         score=report_score(report, weights), rms_e_late=report.metrics["rms_e_late"],
         peak=max(report.metrics["peak_x"] + report.metrics["peak_xi"]), tail=tail,
-        cvar=report.worst_ratio_cvar, first_violation_s=report.metrics["first_violation_s"],
+        cvar=report.worst_ratio_cvar, first_violation_s=report.metrics["first_violation_s"], power=power,
     )
 
 
 def check_entries(scenario: Scenario, candidates: list[Gains], *, settings: TunerSettings, weights: CostWeights,
                   verification: VerificationSettings) -> list[CheckEntry]:
-    """`check_candidates`, each report turned into its `check_entry` under settings.check_tail_level."""
+    """`check_candidates`, each report turned into its `check_entry` under the run's pass rule."""
     reports = check_candidates(scenario, candidates, settings=settings, verification=verification)
-    return [check_entry(r, weights, settings.check_tail_level) for r in reports]
+    claim = ClaimRule.of(settings, verification)
+    return [check_entry(r, weights, settings.check_tail_level, claim) for r in reports]
 
 
 def better(entry: CheckEntry, best: CheckEntry | None) -> bool:

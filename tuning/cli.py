@@ -118,13 +118,16 @@ class _Parser(argparse.ArgumentParser):
     """argparse exits 2 on bad flags already; keep its message format."""
 
 
-def _scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=sorted(cfc_torch.presets.PRESETS), help="a paper example (SPEC §5)")
-    p.add_argument("--config", type=Path, help="TOML file: a custom scenario and/or settings (see tuning/config.py)")
+def _scenario_args(p: argparse.ArgumentParser, seed_help: str = "run seed; the noise seeds of every role (tuning, "
+                   "checks, held-out verification) derive from it, disjoint by construction (default 0)") -> None:
+    p.add_argument("--preset", choices=sorted(cfc_torch.presets.PRESETS),
+                   help="one of the paper's examples (docs/reproducing.md)")
+    p.add_argument("--config", type=Path, help="TOML file: a custom scenario and/or settings (docs/cli.md, "
+                   "\"TOML reference\")")
     p.add_argument("--horizon", type=float, help="horizon T in seconds of the scenario, checks and verification "
                    "(default: the scenario's, 30 s for the presets)")
     p.add_argument("--dt", type=float, help="step in seconds (default: the scenario's, 1e-3)")
-    p.add_argument("--seed", type=int, default=None, help="run seed; noise seeds by role derive from it (default 0)")
+    p.add_argument("--seed", type=int, default=None, help=seed_help)
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run on a scenario whose bounds reach <= 0 (results are never verified there)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: fastest here; "
@@ -249,6 +252,22 @@ def load_gains_file(path: Path, n: int) -> tuple[Gains, dict[str, Any]]:
     return gains, meta
 
 
+def with_file_structure(path: Path, meta: dict[str, Any], scenario: cfc_torch.Scenario) -> cfc_torch.Scenario:
+    """The scenario with the controller structure a gains file records ("controller" in its gains).
+
+    A file that records none keeps the scenario's structure, so that files of the paper's
+    structure read as they always have.
+    """
+    gains = meta.get("gains") if isinstance(meta.get("gains"), dict) else meta
+    if not isinstance(gains, dict) or "controller" not in gains:
+        return scenario
+    try:
+        variant = cfc_torch.variant_from_dict(gains["controller"])
+    except cfc_torch.CFCError as exc:
+        raise ConfigError(f"{path}: gains.controller: {exc}") from exc
+    return scenario if variant == scenario.options.variant else scenario.with_controller(variant=variant)
+
+
 def _allow_recompiles(enabled: bool) -> None:
     """Workaround: let torch.compile keep more specialisations per function.
 
@@ -321,11 +340,19 @@ def _tune_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", nargs="?", const="on", choices=RESUME_MODES, default=None,
                    help="continue the run in --out from its checkpoint (refused if there is none, or if it is "
                    "another job's); '--resume auto': continue it if there is one, else start afresh")
-    p.add_argument("--tune", help="gains to tune, comma-separated, of c,a,gamma,sigma,zeta,zeta_m,kb (default: "
-                   "c,a,gamma,sigma,zeta; kb: one scale per channel on the barrier bounds kb_i(t))")
+    p.add_argument("--tune", help="gains to tune, comma-separated, of c,a,gamma,sigma,zeta,zeta_m,kb and a "
+                   "variant's k_I, Gamma, ell (default: c,a,gamma,sigma,zeta; kb: one scale per channel on the "
+                   "barrier bounds kb_i(t))")
     p.add_argument("--start", default="auto",
                    help="start gains: 'auto' (default: check the paper gains and their gentle variant, start from "
                         "the better), 'paper', 'gentle' (every c_i = c_min + 0.1) or a gains JSON file")
+    p.add_argument("--variant", choices=("paper", *cfc_torch.variants.VARIANTS),
+                   help="controller structure: 'paper' (the paper's, default) or a variant of the same family that "
+                   "cancels a drift the paper's laws leave as a bias (docs/model.md#controller-variants); its "
+                   "parameters (k_I, Gamma, ell) start at their documented values and join --tune by name")
+    p.add_argument("--reference", action="append", metavar="NAME=FILE",
+                   help="a gains file to run beside the tuned and paper gains in the final table, on the same "
+                   "held-out noise and in its own controller structure (e.g. a variant's shipped design); repeatable")
     p.add_argument("--c-min", type=float, help="floor of c (default 1.5, SPEC §3.3)")
     p.add_argument("--box", action="append", metavar="NAME=LO,HI", help="search box of a gain minus its floor, "
                    "e.g. --box kb=0.1,4 (the kb scale); repeatable; over the config's [box]")
@@ -348,6 +375,10 @@ def _tune_parser() -> argparse.ArgumentParser:
     g.add_argument("--check-paths", type=int, help="paths of the check batch (default 3000)")
     g.add_argument("--check-tail-level", type=float,
                    help="a check passes when the estimated violation probability is <= this (default 1e-4; 0: off, then no check path may violate)")
+    g.add_argument("--claim-power", type=float,
+                   help="a check passes when the predicted probability that the held-out verification (--verify-paths "
+                        "at --level) passes is at least this, from the check's estimated violation rate and the "
+                        "estimator's measured scatter (default 0.95; 0: off, then --check-tail-level decides)")
     g.add_argument("--frontier-checks", type=int,
                    help="after the loop, bisect from the best passing iterate towards the best-tracking failed one "
                         "with N checks (default 0: off; TunerSettings.frontier_checks)")
@@ -378,7 +409,7 @@ _TUNER_FLAGS = {"iterations": "--iterations", "paths": "--paths", "horizon": "--
                 "lr": "--lr", "adam_eps": "--adam-eps", "grad_clip": "--grad-clip", "grad_checkpoint": "--grad-checkpoint",
                 "check_every": "--check-every", "check_paths": "--check-paths",
                 "check_tail_level": "--check-tail-level", "seed": "--seed", "fd_step": "--fd-step",
-                "zeroth_order": "--zeroth-order", "frontier_checks": "--frontier-checks"}
+                "zeroth_order": "--zeroth-order", "frontier_checks": "--frontier-checks", "claim_power": "--claim-power"}
 _VERIFY_FLAGS = {"paths": "--verify-paths", "batch": "--verify-batch", "level": "--level",
                  "confidence": "--confidence", "seed": "--seed"}
 
@@ -391,7 +422,7 @@ def _tuner_settings(args: argparse.Namespace, cfgt: dict[str, Any], seed: int, c
         "grad_clip": args.grad_clip, "grad_checkpoint": args.grad_checkpoint, "check_every": args.check_every,
         "check_paths": args.check_paths, "seed": seed, "check_tail_level": args.check_tail_level or None,
         "allow_infeasible": True if args.allow_infeasible else None, "compile": compile_, "fd_step": args.fd_step,
-        "frontier_checks": args.frontier_checks,
+        "frontier_checks": args.frontier_checks, "claim_power": args.claim_power or None,
         "zeroth_order": None if args.zeroth_order is None else tuple(
             n.strip() for n in args.zeroth_order.split(",") if n.strip() and n.strip() != "none"),
     }
@@ -400,6 +431,8 @@ def _tuner_settings(args: argparse.Namespace, cfgt: dict[str, Any], seed: int, c
         settings = dataclasses.replace(settings, patience=None if args.patience == 0 else args.patience)
     if args.check_tail_level == 0:
         settings = dataclasses.replace(settings, check_tail_level=None)
+    if args.claim_power == 0:
+        settings = dataclasses.replace(settings, claim_power=None)
     return settings
 
 
@@ -411,18 +444,31 @@ def _check_minibatch_steps(scenario: cfc_torch.Scenario, settings: TunerSettings
                           f"scenario's) is not a whole number of steps dt = {dt:g}; pick a horizon that is")
 
 
-def _start_gains(args: argparse.Namespace, cfg: Config | None, scenario: cfc_torch.Scenario) -> Gains:
+def _start_gains(args: argparse.Namespace, cfg: Config | None,
+                 scenario: cfc_torch.Scenario) -> tuple[Gains, cfc_torch.Scenario]:
+    """(start gains, the scenario in their controller structure: a --start file's own, if it records one)."""
     if args.start not in START_MODES:
-        return load_gains_file(Path(args.start), scenario.n)[0]
+        gains, meta = load_gains_file(Path(args.start), scenario.n)
+        file_sc = with_file_structure(Path(args.start), meta, scenario)
+        if file_sc.options.variant != scenario.options.variant and scenario.options.variant is not None:
+            raise ConfigError(f"--start {args.start}: the file's gains are for the controller "
+                              f"{_structure_name(file_sc)}, the config selects {_structure_name(scenario)}; start "
+                              "from gains of the selected structure, or drop [scenario.options] variant")
+        return gains, file_sc
     if cfg is not None and cfg.start is not None:
         try:
             cfg.start.broadcast(scenario.n, dtype=torch.float64, device="cpu")
         except cfc_torch.CFCError as exc:
             raise ConfigError(f"{args.config}: [start]: {exc}") from exc
-        return cfg.start
+        return cfg.start, scenario
     if scenario.paper_gains is not None:
-        return scenario.paper_gains
+        return scenario.paper_gains, scenario
     raise ConfigError("no start gains: the scenario has no paper gains; give [start] in the config or --start FILE")
+
+
+def _structure_name(scenario: cfc_torch.Scenario) -> str:
+    variant = scenario.options.variant
+    return "of the paper's structure" if variant is None else f"variant {variant.name!r}"
 
 
 def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
@@ -431,6 +477,9 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
     _check_out(args.out)
     cfg = load_config(args.config) if args.config else None
     scenario, info = _resolve_scenario(args, cfg)
+    if args.variant is not None:
+        scenario = scenario.with_controller(variant=cfc_torch.variant_from_dict(args.variant))
+        info = {**info, "variant": args.variant}
     cfgt = dict(cfg.tuner) if cfg else {}
     seed = args.seed if args.seed is not None else cfgt.pop("seed", 0)
     cfgt.pop("seed", None)
@@ -457,7 +506,7 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
     if settings.allow_infeasible != verification.allow_infeasible:
         raise ConfigError("allow_infeasible differs between [tune] and [verify]; use --allow-infeasible")
     mode = args.start if args.start in START_MODES else "file"
-    start = _start_gains(args, cfg, scenario)
+    start, scenario = _start_gains(args, cfg, scenario)
     try:
         tune_names = parse_tune(args.tune if args.tune is not None else (cfg.tune if cfg and cfg.tune else None))
     except ParamError as exc:
@@ -466,6 +515,9 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
     if not (math.isfinite(c_min) and c_min >= 0):
         raise ConfigError(f"--c-min {c_min:g}: give a finite floor >= 0 for c (the theory asks c_i > 3/2)")
     nominal = "paper" if start is scenario.paper_gains else "given"
+    variant = scenario.options.variant
+    if variant is not None:  # the variant's parameters the start lacks: their documented start values
+        start = _checked_start(variant.with_defaults(start, scenario.n), scenario)
     candidates: dict[str, Gains] = {}
     if mode == "gentle":
         start = gentle_start(start, scenario.n, c_min)
@@ -477,15 +529,45 @@ def _build_job(args: argparse.Namespace, argv: list[str]) -> TuneJob:
     space = GainSpace(start=start, n=scenario.n, tune=tune_names, c_min=c_min, box=box,
                       kb_base=barrier_base(scenario, start), kb_limit=barrier_limits(scenario.n, scenario.dt, kb_edge),
                       kb_horizon=scenario.t_final)
-    refs = {}
-    if scenario.paper_gains is not None:
+    refs: dict[str, Gains | cfc_torch.Design] = {}
+    if scenario.paper_gains is not None and variant is not None:  # the paper's gains in the paper's structure
+        refs["paper"] = cfc_torch.Design(gains=scenario.paper_gains, variant=None)
+    elif scenario.paper_gains is not None:
         refs["paper"] = scenario.paper_gains if start is not scenario.paper_gains else start
+    refs.update(_reference_designs(args.reference or [], scenario))
     rs = args.random_search if args.random_search is not None else (cfg.random_search if cfg and cfg.random_search
                                                                     else 0)
     return TuneJob(scenario=scenario, space=space, settings=settings, weights=weights, verification=verification,
                    out=args.out, references=refs, random_search=rs, start_candidates=candidates,
                    command=["cfc-tune", *argv],
                    scenario_info=info)
+
+
+def _reference_designs(specs: list[str], scenario: cfc_torch.Scenario) -> dict[str, cfc_torch.Design]:
+    """--reference NAME=FILE: each file's design (its gains in its recorded controller structure)."""
+    out: dict[str, cfc_torch.Design] = {}
+    for spec in specs:
+        name, sep, file = spec.partition("=")
+        if not sep or not name.strip() or not file.strip():
+            raise ConfigError(f"--reference {spec}: give NAME=FILE, e.g. --reference "
+                              "integral=examples/results/paper_example_1_integral_tuned.json")
+        if name.strip() in ("tuned", "paper", "start") or name.strip() in out:
+            raise ConfigError(f"--reference {spec}: the name {name.strip()!r} is taken; pick another")
+        path = Path(file.strip())
+        gains, meta = load_gains_file(path, scenario.n)
+        variant = with_file_structure(path, meta, scenario.with_controller(variant=None)).options.variant
+        out[name.strip()] = cfc_torch.Design(gains=gains, variant=variant)
+    return out
+
+
+def _checked_start(start: Gains, scenario: cfc_torch.Scenario) -> Gains:
+    """The start gains, with the variant's parameters checked against the scenario's n channels."""
+    try:
+        start.broadcast_variant(scenario.options.variant.param_rows(scenario.n), scenario.n, dtype=torch.float64,
+                                device="cpu")
+    except cfc_torch.CFCError as exc:
+        raise ConfigError(f"start gains: {exc}") from exc
+    return start
 
 
 def _resume_flag(job: TuneJob, mode: str | None) -> bool:
@@ -576,7 +658,7 @@ def tune_main(argv: list[str] | None = None) -> int:
         from .plots import plot_history, plot_trajectories
         from .seeds import seed_for
 
-        refs = {"returned": Gains.from_dict(payload["gains"]), **job.references}
+        refs = {"returned": cfc_torch.Design.from_dict(payload["gains"]), **job.references}
         plot_trajectories(job.scenario, refs, job.out / "trajectories.png", paths=3,
                           seed=seed_for(job.settings.seed, "verify", 99_999))
         if payload["history"]:
@@ -588,21 +670,31 @@ def tune_main(argv: list[str] | None = None) -> int:
 # ---------------------------------------------------------------------------- cfc-verify
 def _verify_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cfc-verify", description="Verify gains on held-out noise: count violating paths and give the "
-                "one-sided Clopper-Pearson upper bound on the violation probability.")
-    p.add_argument("gains", type=Path, help="a gains JSON file (a cfc-tune gains.json, or {c, a, gamma, sigma, zeta})")
-    _scenario_args(p)
+                "one-sided Clopper-Pearson upper bound on the violation probability, and the estimated probability "
+                "that a verification on as many fresh paths passes.",
+                epilog="exit codes: 0 verified, 3 not verified, 2 bad input, 130 interrupted (Ctrl-C). "
+                "See docs/cli.md.")
+    p.add_argument("gains", type=Path, help="a gains JSON file (a cfc-tune gains.json, or {c, a, gamma, sigma, zeta}); "
+                   "its recorded controller structure is used, and without --preset/--config its recorded scenario")
+    _scenario_args(p, seed_help="run seed of the held-out noise (default: for a cfc-tune file, the file's run seed "
+                   "+ 1, noise the tuner never used; for other files 0). The tuner's own held-out noise is its run "
+                   "seed: give it to repeat the tuner's verification")
     p.add_argument("--paths", type=int, help="paths (default 3000)")
     p.add_argument("--batch", type=int, help="paths per simulate call (default 1000)")
     p.add_argument("--level", type=float, help="required bound (default 1e-3)")
     p.add_argument("--confidence", type=float, help="confidence of the bound (default 0.95)")
-    p.add_argument("--dtype", choices=("float64", "float32"))
+    p.add_argument("--dtype", choices=("float64", "float32"), help="precision of the counted paths (default "
+                   "float64, in which claims are made)")
+    p.add_argument("--precision", choices=("screened", "exact"), help="with float64: 'screened' (default) runs "
+                   "every path in float32 and re-runs in float64 the paths near a bound, so counts are float64's; "
+                   "'exact' runs every path in float64")
     p.add_argument("--bridge", action="store_true", help="also estimate between-step crossings (Brownian bridge)")
     p.add_argument("--early-stop", action="store_true", help="stop once the bound can no longer reach the level")
     p.add_argument("--compare-paper", action="store_true", help="run the paper gains on the same noise, print a table")
     p.add_argument("--json", type=Path, help="write the report(s) to this JSON file")
     p.add_argument("--ledger", type=Path, help="keep each finished batch in this file; rerun with it to continue "
                    "an interrupted verification (same result as an uninterrupted one)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
 
 
@@ -620,39 +712,97 @@ def _check_not_tuned_on(path: Path, meta: dict[str, Any], vs: VerificationSettin
         raise ConfigError(f"verification seeds {clash[:3]} were used for tuning these gains; use another --seed")
 
 
+def _file_run_seed(path: Path, meta: dict[str, Any]) -> int | None:
+    """The run seed of a cfc-tune gains file (its seeds.seed), None for other files."""
+    seeds = meta.get("seeds")
+    seed = seeds.get("seed") if isinstance(seeds, dict) else None
+    if seed is None:
+        return None
+    if not (isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
+        raise ConfigError(f"{path}: seeds.seed = {seed!r}; expected the run seed cfc-tune writes (an int >= 0)")
+    return seed
+
+
+def _scenario_from_file(args: argparse.Namespace, path: Path) -> None:
+    """Without --preset and --config: the preset or config a cfc-tune gains file records (and its horizon)."""
+    if args.preset or args.config:
+        return
+    try:
+        import json
+
+        info = json.loads(path.read_text(encoding="utf-8")).get("scenario")
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+        info = None
+    if not isinstance(info, dict) or not (info.get("preset") or info.get("config")):
+        raise ConfigError(f"{path} records no scenario (it is not a cfc-tune gains.json); give --preset NAME or "
+                          "--config FILE")
+    if info.get("preset"):
+        args.preset = info["preset"]
+    else:
+        args.config = Path(info["config"])
+        if not args.config.is_file():
+            raise ConfigError(f"{path} was made with --config {args.config}, which does not exist here; give "
+                              "--config FILE (or --preset NAME)")
+    for attr, key in (("horizon", "t_final"), ("dt", "dt")):
+        if getattr(args, attr) is None and isinstance(info.get(key), (int, float)):
+            setattr(args, attr, float(info[key]))
+
+
+def _verify_seed(args: argparse.Namespace, cfgv: dict[str, Any], run_seed: int | None) -> tuple[int, str]:
+    """(the run seed of the verification noise, a sentence saying whose noise it is)."""
+    if args.seed is not None or "seed" in cfgv:
+        seed = args.seed if args.seed is not None else cfgv["seed"]
+        _check_seed(seed, "--seed" if args.seed is not None else "[verify].seed")
+        whose = ("the tuner's own held-out noise (its final verification)" if seed == run_seed else
+                 "held-out noise the tuner never used" if run_seed is not None else "held-out noise")
+        return seed, whose
+    if run_seed is None:
+        return 0, "held-out noise of run seed 0"
+    return run_seed + 1, (f"held-out noise the tuner never used (its run seed is {run_seed}; --seed {run_seed} "
+                          "repeats its own verification)")
+
+
+def _verify_inputs(args: argparse.Namespace) -> tuple[cfc_torch.Scenario, Gains, dict[str, Any],
+                                                       VerificationSettings, str]:
+    """(scenario in the file's structure, gains, the file's metadata, settings, whose noise) from the command line."""
+    _check_positive_int("--threads", args.threads)
+    if args.json is not None:
+        _check_json_target(args.json)
+    _scenario_from_file(args, args.gains)
+    cfg = load_config(args.config) if args.config else None
+    scenario, _ = _resolve_scenario(args, cfg)
+    gains, meta = load_gains_file(args.gains, scenario.n)
+    scenario = with_file_structure(args.gains, meta, scenario)
+    cfgv = dict(cfg.verify) if cfg else {}
+    seed, whose = _verify_seed(args, cfgv, _file_run_seed(args.gains, meta))
+    cfgv.pop("seed", None)
+    flags = {"paths": args.paths, "batch": args.batch, "level": args.level, "confidence": args.confidence,
+             "dtype": args.dtype, "precision": args.precision, "seed": seed,
+             "brownian_bridge": True if args.bridge else None, "early_stop": True if args.early_stop else None,
+             "allow_infeasible": True if args.allow_infeasible else None,
+             "compile": True if args.compile is None else args.compile}
+    vs = _settings(VerificationSettings, cfgv, flags, "verification settings",
+                   {"paths": "--paths", "batch": "--batch", "level": "--level", "confidence": "--confidence"})
+    vs = dataclasses.replace(vs, t_final=scenario.t_final, dt=scenario.dt)
+    _check_not_tuned_on(args.gains, meta, vs)
+    file_scenario = meta.get("scenario", {}).get("name") if isinstance(meta.get("scenario"), dict) else None
+    if file_scenario and file_scenario != scenario.name:
+        print(f"note: {args.gains} was made for scenario {file_scenario!r}; verifying on {scenario.name!r}",
+              file=sys.stderr)
+    check_feasible(scenario, scenario.t_final, vs.allow_infeasible)
+    if args.compare_paper and scenario.paper_gains is None:
+        raise ConfigError(f"--compare-paper: scenario {scenario.name!r} has no paper gains")
+    return scenario, gains, meta, vs, whose
+
+
 def verify_main(argv: list[str] | None = None) -> int:
     """Entry point of `cfc-verify`. Returns 0 verified, 3 not verified, 2 bad input, 130 Ctrl-C."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _verify_parser().parse_args(argv)
     try:
-        _check_positive_int("--threads", args.threads)
-        if args.json is not None:
-            _check_json_target(args.json)
         distributed.setup()  # under torchrun: join the group; rank 0 alone prints and writes
         distributed.mute_other_ranks()
-        cfg = load_config(args.config) if args.config else None
-        scenario, _ = _resolve_scenario(args, cfg)
-        gains, meta = load_gains_file(args.gains, scenario.n)
-        cfgv = dict(cfg.verify) if cfg else {}
-        seed = args.seed if args.seed is not None else cfgv.pop("seed", 0)
-        cfgv.pop("seed", None)
-        _check_seed(seed, "--seed" if args.seed is not None else "[verify].seed")
-        flags = {"paths": args.paths, "batch": args.batch, "level": args.level, "confidence": args.confidence,
-                 "dtype": args.dtype, "seed": seed, "brownian_bridge": True if args.bridge else None,
-                 "early_stop": True if args.early_stop else None,
-                 "allow_infeasible": True if args.allow_infeasible else None,
-                 "compile": True if args.compile is None else args.compile}
-        vs = _settings(VerificationSettings, cfgv, flags, "verification settings",
-                       {"paths": "--paths", "batch": "--batch", "level": "--level", "confidence": "--confidence"})
-        vs = dataclasses.replace(vs, t_final=scenario.t_final, dt=scenario.dt)
-        _check_not_tuned_on(args.gains, meta, vs)
-        file_scenario = meta.get("scenario", {}).get("name") if isinstance(meta.get("scenario"), dict) else None
-        if file_scenario and file_scenario != scenario.name:
-            print(f"note: {args.gains} was made for scenario {file_scenario!r}; verifying on {scenario.name!r}",
-                  file=sys.stderr)
-        check_feasible(scenario, scenario.t_final, vs.allow_infeasible)
-        if args.compare_paper and scenario.paper_gains is None:
-            raise ConfigError(f"--compare-paper: scenario {scenario.name!r} has no paper gains")
+        scenario, gains, _, vs, whose = _verify_inputs(args)
     except (ValueError, SeedError) as exc:
         return _fail(str(exc))
     except KeyboardInterrupt:
@@ -660,12 +810,14 @@ def verify_main(argv: list[str] | None = None) -> int:
         return _interrupted()
     torch.set_num_threads(args.threads)
     _allow_recompiles(vs.compile)
-    cands = {"gains": gains}
-    if args.compare_paper:
-        cands["paper"] = scenario.paper_gains
+    cands: dict[str, Gains | cfc_torch.Design] = {"gains": gains}
+    if args.compare_paper:  # the paper's gains in the paper's structure, on the same noise
+        cands["paper"] = cfc_torch.Design(gains=scenario.paper_gains, variant=None)
     bar = Progress(vs.paths, label="verify", enabled=not args.no_progress)
-    print(f"cfc-verify: {args.gains} on {scenario.name}, {vs.paths} paths of {scenario.t_final:g} s "
-          f"(dt {scenario.dt:g}, {vs.dtype}), seed {seed}", file=sys.stderr)
+    structure = scenario.options.variant.name if scenario.options.variant is not None else "the paper's structure"
+    print(f"cfc-verify: {args.gains} ({structure}) on {scenario.name}, {vs.paths} paths of {scenario.t_final:g} s "
+          f"(dt {scenario.dt:g}, {vs.dtype}{', screened' if vs.screened else ''}), run seed {vs.seed}: {whose}",
+          file=sys.stderr)
     try:
         reports = verify_population(scenario, list(cands.values()), vs, progress=lambda d, t: bar.update(d),
                                     ledger=args.ledger)
@@ -684,9 +836,9 @@ def verify_main(argv: list[str] | None = None) -> int:
     print(rep.line())
     if rep.bridge_expected_extra is not None:
         print(f"Brownian bridge: about {rep.bridge_expected_extra:.3g} more paths may cross between steps "
-              "(SPEC §6 counts violations at the steps)")
+              "(violations are counted at the steps)")
     if args.json and distributed.is_main():
-        write_json(args.json, {"scenario": scenario.name, "gains_file": str(args.gains),
+        write_json(args.json, {"scenario": scenario.name, "gains_file": str(args.gains), "noise": whose,
                                "command": shlex.join(["cfc-verify", *argv]),
                                "reports": {k: r.to_dict() for k, r in by_name.items()}})
     return distributed.exit_code(EXIT_VERIFIED if rep.verified else EXIT_NOT_VERIFIED)

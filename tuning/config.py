@@ -47,6 +47,9 @@ read, before anything runs; errors name the file, the key, the value and a fix.
     [scenario.options]             # kb_rate_sign (+1 derived, -1 printed), m_hat, compensation (true:
                                    # the r_i of (26), (40), (54); false: r ≡ 0, initial r must be 0)
     m_hat = 1.0
+    variant = "integral-action"    # a controller variant (cfc_torch.variants): "paper" (default),
+                                   # "integral-action", "weight-vector", "disturbance-observer", or
+                                   # a table { name = "integral-action", limit = 5.0 } with its settings
 
     [start]                        # start gains (default: the scenario's paper gains)
     c = [3.0, 3.0]
@@ -54,6 +57,7 @@ read, before anything runs; errors name the file, the key, the value and a fix.
     gamma = 1.0
     sigma = 0.1
     zeta = 20.0
+    k_I = 2.0                      # a variant's parameters (k_I, Gamma, ell); default: its start values
 
     [tune]                         # tuner settings (TunerSettings names) and:
     gains = ["c", "zeta", "kb"]    # which gains are tuned (default: c, a, gamma, sigma, zeta);
@@ -385,10 +389,30 @@ def _filter(where: str, table: dict[str, Any]) -> CommandFilter:
     return filters[filt]()
 
 
+def _variant(where: str, value: Any) -> cfc_torch.ControllerVariant | None:
+    """[scenario.options].variant: a name, or an inline table { name = "...", settings... }."""
+    key = "[scenario.options].variant"
+    names = ", ".join(["paper", *cfc_torch.variants.VARIANTS])
+    if isinstance(value, str):
+        data: dict[str, Any] = {"variant": value}
+    elif isinstance(value, dict) and isinstance(value.get("name"), str):
+        data = {"variant": value["name"], **{k: v for k, v in value.items() if k != "name"}}
+    else:
+        raise _err(where, key, value, f'give a name ({names}) or a table {{ name = "integral-action", limit = 5.0 }}')
+    try:
+        return cfc_torch.variant_from_dict(data)
+    except cfc_torch.CFCError as exc:
+        raise ConfigError(f"{where}: {key}: {exc}") from exc
+
+
 def _options(where: str, table: Any, base: ControllerOptions | None = None) -> ControllerOptions:
-    """[scenario.options] over ``base`` (default: ControllerOptions()): kb_rate_sign, m_hat, compensation."""
-    opts = _check_keys(where, table, "scenario.options", {"kb_rate_sign", "m_hat", "compensation"})
-    kw = {k: (_bool if k == "compensation" else _number)(where, f"[scenario.options].{k}", v) for k, v in opts.items()}
+    """[scenario.options] over ``base`` (default: ControllerOptions()): kb_rate_sign, m_hat, compensation,
+    variant (the controller variant, cfc_torch.variants)."""
+    opts = _check_keys(where, table, "scenario.options", {"kb_rate_sign", "m_hat", "compensation", "variant"})
+    kw: dict[str, Any] = {k: (_bool if k == "compensation" else _number)(where, f"[scenario.options].{k}", v)
+                          for k, v in opts.items() if k != "variant"}
+    if "variant" in opts:
+        kw["variant"] = _variant(where, opts["variant"])
     try:
         return dataclasses.replace(base or ControllerOptions(), **kw)
     except cfc_torch.CFCError as exc:
@@ -447,7 +471,7 @@ def _scenario(where: str, table: Any, base: Path) -> Scenario:
 
 
 def _gains(where: str, table: Any) -> Gains:
-    table = _check_keys(where, table, "start", {"c", "a", "gamma", "sigma", "zeta", "zeta_m"})
+    table = _check_keys(where, table, "start", {"c", "a", "gamma", "sigma", "zeta", "zeta_m", "k_I", "Gamma", "ell"})
     missing = [k for k in ("c", "a", "gamma", "sigma", "zeta") if k not in table]
     if missing:
         raise ConfigError(f"{where}: [start] lacks {missing}; give c, a, gamma, sigma, zeta (zeta_m optional)")

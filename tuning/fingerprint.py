@@ -27,6 +27,9 @@ import torch
 __all__ = ["callable_content", "content", "describe_differences", "differences"]
 
 _SKIP_FIELDS = {"notes"}
+# Fields added with a default that keeps the earlier meaning: left out while they hold it, so that
+# fingerprints (checkpoints, ledgers) made before they existed still match.
+_SKIP_WHEN_NONE = {"variant", "k_I", "Gamma", "ell"}
 _LIST_UP_TO = 64  # tensors with more entries are kept as a digest of their float64 bytes
 
 
@@ -102,8 +105,9 @@ def content(obj: Any, _depth: int = 0) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         out: dict[str, Any] = {"type": f"{type(obj).__module__}.{type(obj).__qualname__}"}
         for f in dataclasses.fields(obj):
-            if f.name not in _SKIP_FIELDS:
-                out[f.name] = content(getattr(obj, f.name), _depth + 1)
+            value = getattr(obj, f.name)
+            if f.name not in _SKIP_FIELDS and not (f.name in _SKIP_WHEN_NONE and value is None):
+                out[f.name] = content(value, _depth + 1)
         return out
     if isinstance(obj, dict):
         return {str(k): content(v, _depth + 1) for k, v in obj.items()}

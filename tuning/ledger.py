@@ -38,7 +38,7 @@ from typing import Any
 import torch
 
 import cfc_torch
-from cfc_torch import Gains, Scenario
+from cfc_torch import Design, Scenario
 
 from . import fingerprint
 from .io import atomic_write_text
@@ -61,17 +61,18 @@ def scenario_fingerprint(scenario: Scenario) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def verification_key(scenario: Scenario, candidates: list[Gains], settings: Any, *, t_final: float,
+def verification_key(scenario: Scenario, candidates: list[Design], settings: Any, *, t_final: float,
                      dt: float) -> dict[str, Any]:
     """What determines a verification's per-batch numbers (settings: a VerificationSettings)."""
     s = settings
     key = {
         "scenario": scenario.name, "scenario_sha256": scenario_fingerprint(scenario),
-        "candidates": [g.to_dict() for g in candidates],
+        "candidates": [d.to_dict() for d in candidates],
         "seed": s.seed, "role": s.role, "paths": s.paths, "batch": s.batch, "t_final": float(t_final),
         "dt": float(dt), "dtype": s.dtype, "brownian_bridge": s.brownian_bridge, "compile": s.compile,
         "early_stop": s.early_stop, "level": s.level, "confidence": s.confidence, "looks": s.looks,
         "cvar_beta": s.cvar_beta,
+        **({"precision": "screened", "screen_margin": s.screen_margin} if s.screened else {}),
         "versions": {"cfc_torch": str(cfc_torch.__version__), "torch": str(torch.__version__)},
     }
     return json.loads(json.dumps(key))  # tuples -> lists: compares equal to a key read back

@@ -25,6 +25,7 @@ s_i lives in the box (lo, hi) like any gain (floor 0), and hi is capped per chan
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -33,12 +34,15 @@ import torch
 
 from cfc_torch import BarrierBounds, Gains, Scenario, SumOfSines, sampled_loop_limit
 from cfc_torch.gains import default_zeta_m
+from cfc_torch.variants import VARIANTS
 
-__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "KB_EDGE_FRACTION", "GainSpace", "ParamError", "barrier_base", "barrier_limits", "parse_box",
+__all__ = ["DEFAULT_BOX", "GAIN_NAMES", "VARIANT_NAMES", "KB_EDGE_FRACTION", "GainSpace", "ParamError", "barrier_base", "barrier_limits", "parse_box",
            "gentle_start", "parse_tune"]
 
-GAIN_NAMES = ("c", "a", "gamma", "sigma", "zeta", "zeta_m", "kb")
-_CHANNEL = ("c", "a", "gamma", "sigma", "kb")
+GAIN_NAMES = ("c", "a", "gamma", "sigma", "zeta", "zeta_m", "kb", "k_I", "Gamma", "ell")
+_CHANNEL = ("c", "a", "gamma", "sigma", "kb", "Gamma", "ell")
+#: The controller variants' parameters (cfc_torch.variants): None in gains of the paper's structure.
+VARIANT_NAMES = ("k_I", "Gamma", "ell")
 DEFAULT_TUNE = ("c", "a", "gamma", "sigma", "zeta")
 
 # Search box for g - floor, per gain: (lo, hi). Wide on purpose (decades); the theory only
@@ -51,6 +55,8 @@ DEFAULT_BOX: dict[str, tuple[float, float]] = {
     "zeta": (1.0, 1e3),
     "zeta_m": (1e-1, 1e6),
     "kb": (0.25, 4.0),  # scale of the start's barrier bounds; hi is also capped by GainSpace.kb_limit
+    # the variants' parameters: their own default boxes (cfc_torch.variants)
+    **{p.name: p.box for cls in VARIANTS.values() for p in cls.parameters},
 }
 
 #: Default fraction of the explicit-Euler edge dt·kb⁴/4 = 2 that the tuned kb may reach (SPEC §9).
@@ -144,7 +150,8 @@ class GainSpace:
     Attributes:
         start: the start gains (no population dimension); fixed gains keep these values.
         n: number of channels (the scenario's n).
-        tune: names of the tuned gains, a subset of c, a, gamma, sigma, zeta, zeta_m. Tuning
+        tune: names of the tuned gains, a subset of c, a, gamma, sigma, zeta, zeta_m, kb and the
+            controller variant's parameters (k_I, Gamma, ell; the start must carry them). Tuning
             zeta alone keeps ζ_m tied to ζ by SPEC §3.5 (if the start has no explicit ζ_m);
             naming zeta_m makes it a free gain of its own.
         c_min: floor of c (SPEC §3.3: the theory asks c_i > 3/2).
@@ -276,6 +283,10 @@ class GainSpace:
         if name == "zeta_m":
             z = g.zeta_m
             return (default_zeta_m(g.zeta) if z is None else z).detach().to(torch.float64).reshape(())
+        if name in VARIANT_NAMES and getattr(g, name) is None:
+            raise ParamError(f"tune names {name}, but the gains have no {name}: it is a parameter of a controller "
+                             "variant; select the variant ([scenario.options] variant, Scenario.with_controller) and "
+                             "start from gains that carry it (ControllerVariant.with_defaults)")
         t = getattr(g, name).detach().to(torch.float64)
         return t.expand(self.n).clone() if name in _CHANNEL else t.reshape(())
 
@@ -339,6 +350,9 @@ class GainSpace:
             if name == "zeta_m" and self.start.zeta_m is None:
                 kw[name] = None  # tied to ζ by SPEC §3.5
                 continue
+            if name in VARIANT_NAMES and getattr(self.start, name) is None:
+                kw[name] = None  # not a parameter of this controller structure
+                continue
             val = self.start_value(name)
             if pop is not None:
                 val = val.expand(pop, *val.shape).clone()
@@ -383,5 +397,4 @@ def gentle_start(gains: Gains, n: int, c_min: float = 1.5, offset: float = 0.1) 
     if gains.population is not None:
         raise ParamError("gentle_start takes one candidate (no population dimension)")
     c = torch.full((n,), float(c_min) + float(offset), dtype=torch.float64)
-    return Gains(c=c, a=gains.a, gamma=gains.gamma, sigma=gains.sigma, zeta=gains.zeta, zeta_m=gains.zeta_m,
-                 kb=gains.kb)
+    return dataclasses.replace(gains, c=c)

@@ -15,14 +15,37 @@ from typing import Any
 import torch
 
 import cfc_torch
-from cfc_torch import Gains, Scenario
+from cfc_torch import Design, Gains, Scenario
 
-__all__ = ["plot_comparison_errors", "plot_history", "plot_paper_figures", "plot_sensitivity", "plot_trajectories"]
+from .verify import as_designs, structure_groups
+
+__all__ = ["plot_comparison_errors", "plot_history", "plot_paper_figures", "plot_sensitivity", "plot_trajectories",
+           "simulate_designs"]
+
+
+def simulate_designs(scenario: Scenario, candidates: Sequence[Gains | Design], **kwargs: Any
+                     ) -> tuple[cfc_torch.Result, torch.Tensor]:
+    """Simulate candidates of any controller structure on the same noise (one population per structure).
+
+    Returns (the result of the first structure's population, for the shared signals, and x of
+    every candidate in order, float64, shape (T', P, M, n)). kwargs go to `cfc_torch.simulate`.
+    """
+    designs = as_designs(scenario, list(candidates))
+    xs: dict[int, torch.Tensor] = {}
+    first = None
+    for group in structure_groups(designs, list(range(len(designs)))):
+        pop = Gains.stack([designs[i].gains for i in group], kb_default=scenario.kb)
+        with torch.no_grad():
+            res = cfc_torch.simulate(designs[group[0]].scenario(scenario), pop, **kwargs)
+        first = first or res
+        for slot, i in enumerate(group):
+            xs[i] = res.x[:, slot].to(torch.float64)
+    return first, torch.stack([xs[i] for i in range(len(designs))], dim=1)
 
 
 def plot_trajectories(
     scenario: Scenario,
-    gains: Mapping[str, Gains],
+    gains: Mapping[str, Gains | Design],
     path: str | os.PathLike,
     *,
     t_final: float | None = None,
@@ -48,13 +71,11 @@ def plot_trajectories(
     import matplotlib.pyplot as plt
 
     names = list(gains)
-    pop = Gains.stack([gains[k] for k in names], kb_default=scenario.kb)
-    with torch.no_grad():
-        res = cfc_torch.simulate(scenario, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed,
-                                 record_every=record_every)
+    res, x = simulate_designs(scenario, [gains[k] for k in names], t_final=t_final, dt=dt, n_paths=paths, seed=seed,
+                              record_every=record_every)
     t = res.t.to(torch.float64)
     kc = scenario.kc.value(t).numpy()  # (T', n): the constraint bounds at the recorded times
-    x = res.x.to(torch.float64).numpy()  # (T', P, M, n)
+    x = x.numpy()  # (T', P, M, n)
     xd = res.w[:, 0, :, 0].to(torch.float64).numpy()
     t = t.numpy()
     n = scenario.n

@@ -22,7 +22,7 @@ def _fmt(v: float | None) -> str:
 def comparison_table(reports: Mapping[str, VerificationReport]) -> str:
     """A plain-text table, one column per candidate (e.g. paper, tuned, random search).
 
-    Rows: rms_e, rms_e_late, max |e|, violating paths, violation fraction with its one-sided
+    Rows: rms_e, rms_e_late with its bias (mean e) and spread (sd e) over [T/2, T], max |e|, violating paths, violation fraction with its one-sided
     Clopper-Pearson upper bound, rms u, failed fraction, verified. Every column ran on the same
     noise seeds (listed under the table).
     """
@@ -32,6 +32,8 @@ def comparison_table(reports: Mapping[str, VerificationReport]) -> str:
     rows = [
         ("rms_e", [_fmt(r.metrics["rms_e"]) for r in reports.values()]),
         ("rms_e_late", [_fmt(r.metrics["rms_e_late"]) for r in reports.values()]),
+        ("  mean e (bias), late", [_fmt(r.metrics.get("mean_e_late")) for r in reports.values()]),
+        ("  sd e, late", [_fmt(r.metrics.get("sd_e_late")) for r in reports.values()]),
         ("max |e|", [_fmt(r.metrics["max_abs_e"]) for r in reports.values()]),
         ("violating paths", [f"{r.violations}/{r.paths}" for r in reports.values()]),
         ("violation fraction", [_fmt(r.violation_fraction) for r in reports.values()]),
@@ -39,6 +41,8 @@ def comparison_table(reports: Mapping[str, VerificationReport]) -> str:
         ("rms u", [_fmt(r.metrics["rms_u"]) for r in reports.values()]),
         ("failed fraction", [_fmt(r.metrics["failed_fraction"]) for r in reports.values()]),
         (f"verified (bound <= {first.level:g})", ["yes" if r.verified else "no" for r in reports.values()]),
+        ("  P(a fresh re-run passes)", [_fmt(r.rerun_pass_probability) if r.rerun_pass_probability is None
+                                        else f"{r.rerun_pass_probability:.3f}" for r in reports.values()]),
     ]
     w0 = max(len(r[0]) for r in rows)
     widths = [max(len(n), *(len(r[1][i]) for r in rows)) for i, n in enumerate(names)]
@@ -72,6 +76,11 @@ def gains_table(gains: Mapping[str, Mapping[str, object]]) -> str:
         return "scenario" if table is None else show(table[part])  # type: ignore[index]
 
     rows = [(k, [show(gains[n].get(k)) for n in names]) for k in keys]
+    rows += [(k, ["-" if gains[n].get(k) is None else show(gains[n][k]) for n in names])  # a variant's parameters
+             for k in ("k_I", "Gamma", "ell") if any(gains[n].get(k) is not None for n in names)]
+    if any(gains[n].get("controller") is not None for n in names):
+        rows.insert(0, ("controller", [str((gains[n].get("controller") or {}).get("variant", "paper"))
+                                       for n in names]))
     if any(gains[n].get("kb") is not None for n in names):
         rows += [(f"kb {part}", [kb(gains[n], part) for n in names]) for part in ("offset", "amplitude")]
     w0 = max(8, *(len(label) + 2 for label, _ in rows))

@@ -25,7 +25,7 @@ import numpy
 import torch
 
 import cfc_torch
-from cfc_torch import Gains, Scenario
+from cfc_torch import ControllerVariant, Design, Gains, Scenario
 from cfc_torch.gains import default_zeta_m
 
 from . import __version__, distributed
@@ -71,9 +71,12 @@ def versions() -> dict[str, str]:
             "numpy": str(numpy.__version__), "python": sys.version.split()[0], "platform": platform.platform()}
 
 
-def gains_payload(gains: Gains) -> dict[str, Any]:
-    """Gains.to_dict() with zeta_m written out (SPEC §3.5's default when it was tied to ζ)."""
-    d = gains.to_dict()
+def gains_payload(gains: Gains | Design, variant: ControllerVariant | None = None) -> dict[str, Any]:
+    """Gains.to_dict() with zeta_m written out (SPEC §3.5's default when it was tied to ζ) and the
+    controller structure under "controller" (a Design's own, else ``variant``; none for the paper's)."""
+    if isinstance(gains, Design):
+        gains, variant = gains.gains, gains.variant
+    d = Design(gains=gains, variant=variant).to_dict()
     if d["zeta_m"] is None:
         d["zeta_m"] = float(default_zeta_m(gains.zeta.detach().to(torch.float64)))
     return d
@@ -88,7 +91,9 @@ class TuneJob:
             verification horizon and step unless `verification` says otherwise.
         space: tuned gains, start and box.
         settings, weights, verification: see TunerSettings, CostWeights, VerificationSettings.
-        references: extra gain sets for the table (e.g. {"paper": scenario.paper_gains}).
+        references: extra gain sets for the table (e.g. {"paper": scenario.paper_gains}); a
+            `cfc_torch.Design` runs in its own controller structure (e.g. the paper's gains beside
+            a tuned variant), on the same noise.
         random_search: baseline candidates (0: none).
         start_candidates: if given, the start is chosen among these (tuning.optimise.choose_start:
             checked on the check batch, passing beats failing, then the lower score) and
@@ -104,7 +109,7 @@ class TuneJob:
     weights: CostWeights
     verification: VerificationSettings
     out: Path
-    references: dict[str, Gains] = field(default_factory=dict)
+    references: dict[str, Gains | Design] = field(default_factory=dict)
     random_search: int = 0
     start_candidates: dict[str, Gains] = field(default_factory=dict)
     command: list[str] = field(default_factory=list)
@@ -318,24 +323,26 @@ def _payload(job: TuneJob, space: GainSpace, result: TuneResult, outcome: FinalO
     table_reports = dict(outcome.table)
     if outcome.source.startswith("start"):
         table_reports = {"returned (start)": outcome.report, **table_reports}
+    variant = job.scenario.options.variant
     table_gains = {"tuned": result.gains, "returned (start)": outcome.gains, "start": space.start, **refs}
     table = comparison_table(table_reports)
-    gains_txt = gains_table({"returned": gains_payload(outcome.gains), **{k: gains_payload(v) for k, v in refs.items()}})
+    gains_txt = gains_table({"returned": gains_payload(outcome.gains, variant),
+                             **{k: gains_payload(v, variant) for k, v in refs.items()}})
     mb_horizon, mb_dt = minibatch_horizon(job.scenario, job.settings)
     t_final = job.verification.t_final or job.scenario.t_final
     return {
         "scenario": {"name": job.scenario.name, **job.scenario_info, "t_final": t_final,
                      "dt": job.verification.dt or job.scenario.dt, "feasibility": job.scenario.feasibility(t_final),
                      "notes": job.scenario.notes},
-        "gains": gains_payload(outcome.gains),
+        "gains": gains_payload(outcome.gains, variant),
         "verified": outcome.report.verified,
         "selected": outcome.source,
         "verification": outcome.report.to_dict(),
-        "comparison": {name: {"verification": rep.to_dict(), "gains": gains_payload(table_gains[name])}
+        "comparison": {name: {"verification": rep.to_dict(), "gains": gains_payload(table_gains[name], variant)}
                        for name, rep in table_reports.items()},
         "table": table,
         "gains_table": gains_txt,
-        "start": {"gains": gains_payload(space.start), "check": result.state.start_check.to_dict(),
+        "start": {"gains": gains_payload(space.start, variant), "check": result.state.start_check.to_dict(),
                   "chosen": None if st.start_choice is None else st.start_choice.name,
                   "candidates": None if st.start_choice is None else st.start_choice.to_dict()["checks"]},
         "tuning": {"settings": job.settings.to_dict(), "weights": job.weights.to_dict(), "tune": list(job.space.tune),

@@ -126,6 +126,11 @@ class TunerSettings:
             measured (check path 707 of seed 100,002 violates for 47 of the 48 sets of a grid over
             c_1 in [1.6, 3], c_2 in [1.6, 6], ζ in [7, 20]), so "no violating check path" can be
             out of reach while the probability is still well below the verification level.
+        claim_power: a check passes when the predicted probability that the held-out
+            verification (its paths, level and confidence) passes is at least this (default
+            0.95; tuning.checks.ClaimRule), so that the returned claim survives a re-run; None:
+            the check_tail_level rule instead. For 12,000 paths at 1e-3 the rule admits an
+            estimated rate up to about 2e-4.
         patience: stop when the smoothed cost (EMA, weight 0.2) has not improved by 0.1% for
             this many iterations (None: never).
         seed: the run seed (tuning.seeds: tune, check and verify noise are disjoint).
@@ -190,6 +195,7 @@ class TunerSettings:
     check_every: int = 5
     check_paths: int = 3000
     check_tail_level: float | None = 1e-4
+    claim_power: float | None = 0.95
     patience: int | None = 20
     seed: int = 0
     allow_infeasible: bool = False
@@ -265,6 +271,10 @@ class TunerSettings:
         if self.backtrack is not None and not (0.0 < self.backtrack <= 1.0):
             raise ValueError(f"TunerSettings.backtrack = {self.backtrack!r}; give a learning-rate factor in (0, 1], "
                              "e.g. 0.5, or None to keep going from a failed iterate")
+        if self.claim_power is not None and not (isinstance(self.claim_power, float) and 0.0 < self.claim_power < 1.0):
+            raise ValueError(f"TunerSettings.claim_power = {self.claim_power!r}; give the least predicted probability "
+                             "that the held-out verification passes, in (0, 1) (default 0.95), or None for the "
+                             "check_tail_level rule")
         if self.check_tail_level is not None and not (0.0 < self.check_tail_level < 1.0):
             raise ValueError(f"TunerSettings.check_tail_level = {self.check_tail_level!r}; give a probability in "
                              "(0, 1), e.g. 1e-4, or None to select on the violation count alone")

@@ -30,13 +30,15 @@ from typing import Any
 import torch
 
 import cfc_torch
-from cfc_torch import Gains, InfeasibleScenarioError, Scenario, ScenarioWarning, clopper_pearson_upper
+from cfc_torch import Design, Gains, InfeasibleScenarioError, Scenario, ScenarioWarning, clopper_pearson_upper
 
 from . import distributed
 from .ledger import Ledger, LedgerError, current_folder, key_id, path_in, verification_key
+from .screen import SCREEN_MARGIN, simulate_screened
 from .seeds import seed_for
 
-__all__ = ["VerificationReport", "VerificationSettings", "check_feasible", "relook", "verify", "verify_population"]
+__all__ = ["VerificationReport", "VerificationSettings", "as_designs", "check_feasible", "relook", "structure_groups",
+           "verify", "verify_population"]
 
 
 def check_feasible(scenario: Scenario, t_final: float, allow_infeasible: bool) -> list[str]:
@@ -80,6 +82,12 @@ class VerificationSettings:
         compile: use simulate's fused path (compile=True).
         cvar_beta: if set, the report's worst_ratio_cvar is the CVaR at this level β of the
             per-path worst ratios (the mean of the worst (1 − β) share; the tuner's risk constraint).
+        precision: with dtype "float64", "screened" (default) runs every path in float32 and
+            re-runs in float64, on the same noise, each path that violated, failed or came within
+            ``screen_margin`` of a bound (tuning.screen): the counts, bounds and fates are those
+            of float64, the other paths' tracking and effort sums float32's. "exact" runs every
+            path in float64.
+        screen_margin: the margin δ of the screen (tuning.screen.SCREEN_MARGIN, measured).
     """
 
     paths: int = 3000
@@ -97,8 +105,16 @@ class VerificationSettings:
     allow_infeasible: bool = False
     compile: bool = False
     cvar_beta: float | None = None
+    precision: str = "screened"
+    screen_margin: float = SCREEN_MARGIN
 
     def __post_init__(self) -> None:
+        if self.precision not in ("screened", "exact"):
+            raise ValueError(f"VerificationSettings.precision = {self.precision!r}; use 'screened' (float32 with "
+                             "float64 re-runs near the bounds, the default) or 'exact' (every path in float64)")
+        if not (isinstance(self.screen_margin, float) and 0.0 < self.screen_margin < 1.0):
+            raise ValueError(f"VerificationSettings.screen_margin = {self.screen_margin!r}; give δ in (0, 1) "
+                             f"(default {SCREEN_MARGIN}, measured by benchmarks/screening_margin.py)")
         if self.cvar_beta is not None and not (0.0 < self.cvar_beta < 1.0):
             raise ValueError(f"VerificationSettings.cvar_beta = {self.cvar_beta!r}; give a level in (0, 1) or None")
         for name in ("paths", "batch", "looks"):
@@ -113,6 +129,11 @@ class VerificationSettings:
             raise ValueError(f"VerificationSettings.dtype = {self.dtype!r}; use 'float64' or 'float32'")
         if self.role not in ("verify", "check"):
             raise ValueError(f"VerificationSettings.role = {self.role!r}; use 'verify' (held-out) or 'check'")
+
+    @property
+    def screened(self) -> bool:
+        """Whether paths run in float32 with float64 re-runs (float64 claims, precision "screened")."""
+        return self.dtype == "float64" and self.precision == "screened"
 
     @property
     def effective_confidence(self) -> float:
@@ -134,7 +155,9 @@ class VerificationReport:
         level, confidence, looks: the request.
         reason: one sentence, why verified or not.
         metrics: SPEC §6 metrics: rms_e, rms_e_late, rms_u, rms_v over the paths that did not
-            fail (`tracked_paths` of them; None if every path failed), max_abs_e, max_abs_u,
+            fail (`tracked_paths` of them; None if every path failed), mean_e_late (the mean of e
+            over [T/2, T] and those paths: the bias) and sd_e_late = sqrt(rms_e_late² −
+            mean_e_late²) (the spread about it), max_abs_e, max_abs_u,
             max_abs_v, peak_x, peak_xi (per channel, max over paths), first_violation_s,
             failed_fraction.
         bridge_expected_extra: expected grid-missed crossings (Brownian bridge) or None.
@@ -145,6 +168,13 @@ class VerificationReport:
             uses to select candidates; not part of the claim. None with fewer than 100 paths.
         worst_ratios: the 10 largest per-path worst ratios, largest first.
         worst_ratio_cvar: the CVaR of the per-path worst ratios at settings.cvar_beta (else None).
+        precision: "exact" (every path in `dtype`) or "screened" (float32 paths, float64 re-runs
+            near the bounds: float64 counts, float32 sums elsewhere); float64_reruns: paths re-run
+            in float64 (summed over the candidates' populations).
+        rerun_pass_probability: the estimated probability that a verification of as many fresh
+            paths, at the same level and confidence, passes (cfc_torch.pass_probability: the
+            posterior predictive of the observed count under a Jeffreys prior). How likely the
+            claim survives someone else's run; an estimate, not part of the claim.
     """
 
     verified: bool
@@ -173,6 +203,9 @@ class VerificationReport:
     tail_probability: float | None = None
     worst_ratios: list[float] = field(default_factory=list)
     worst_ratio_cvar: float | None = None
+    precision: str = "exact"
+    float64_reruns: int = 0
+    rerun_pass_probability: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -184,10 +217,13 @@ class VerificationReport:
     def line(self) -> str:
         """One human line, e.g. 'VERIFIED: 0 of 3000 paths violate (95% upper bound 9.98e-04 <= 1e-03)'."""
         head = "VERIFIED" if self.verified else "NOT VERIFIED"
-        return f"{head}: {self.reason}"
+        power = "" if self.rerun_pass_probability is None else (
+            f"; a verification on {self.paths} fresh paths would pass with probability about "
+            f"{self.rerun_pass_probability:.2f}")
+        return f"{head}: {self.reason}{power}"
 
 
-_SUMS = ("int_e2", "int_e2_late", "int_u2", "int_v2")
+_SUMS = ("int_e2", "int_e2_late", "int_e_late", "int_u2", "int_v2")
 _MAXES = ("max_abs_e", "max_abs_u", "max_abs_v")
 
 
@@ -271,7 +307,7 @@ class _Accumulator:
         self.failed += p.failed
         self.tracked += p.tracked
         for name in self.sums:
-            self.sums[name] += p.sums[name]
+            self.sums[name] += p.sums.get(name, math.nan)  # NaN: a ledger batch of a version without this sum
         self.worst.append(torch.tensor(p.top, dtype=torch.float64))
         self.hits += p.hits
         for name in self.max:
@@ -312,9 +348,13 @@ class _Accumulator:
         def rms(name: str, duration: float) -> float | None:  # None: every path failed
             return math.sqrt(self.sums[name] / (m * duration)) if m else None
 
+        rms_late = rms("int_e2_late", self.Tl)
+        mean_late = self.sums["int_e_late"] / (m * self.Tl) if m and math.isfinite(self.sums["int_e_late"]) else None
         return {
             "rms_e": rms("int_e2", self.T),
-            "rms_e_late": rms("int_e2_late", self.Tl),
+            "rms_e_late": rms_late,
+            "mean_e_late": mean_late,
+            "sd_e_late": None if mean_late is None else math.sqrt(max(rms_late**2 - mean_late**2, 0.0)),
             "max_abs_e": self.max["max_abs_e"],
             "rms_u": rms("int_u2", self.T),
             "max_abs_u": self.max["max_abs_u"],
@@ -354,20 +394,51 @@ def relook(report: VerificationReport, looks: int) -> VerificationReport:
     return dataclasses.replace(report, looks=looks, confidence_effective=conf, upper=upper, verified=ok, reason=why)
 
 
-def _simulate_batch(scenario: Scenario, candidates: list[Gains], active: list[int], *, batch: int, seed: int,
+def structure_groups(designs: list[Design], active: list[int]) -> list[list[int]]:
+    """The active candidates grouped by controller structure, in order of first appearance: each
+    group runs as one population (a population shares one structure)."""
+    groups: list[tuple[Any, list[int]]] = []
+    for i in active:
+        for variant, members in groups:
+            if variant == designs[i].variant:
+                members.append(i)
+                break
+        else:
+            groups.append((designs[i].variant, [i]))
+    return [members for _, members in groups]
+
+
+def _simulate_batch(scenario: Scenario, designs: list[Design], active: list[int], *, batch: int, seed: int,
                     paths: int, t_final: float, dt: float, dtype: torch.dtype, s: VerificationSettings, keep: int,
                     tag: str) -> dict[str, Any]:
-    """One batch of the active candidates as one population: the record every rank folds."""
-    pop = (Gains.stack([candidates[i] for i in active], kb_default=scenario.kb) if len(active) > 1
-           else candidates[active[0]])
-    with torch.no_grad(), warnings.catch_warnings():
-        # The infeasibility (if overridden) is reported once, in the report's warnings.
-        warnings.simplefilter("ignore", ScenarioWarning)
-        res = cfc_torch.simulate(scenario, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed, dtype=dtype,
-                                 record_every=None, brownian_bridge=s.brownian_bridge, compile=s.compile)
-    parts = {str(i): asdict(_Part.of(res, slot if len(active) > 1 else None, keep)) for slot, i in enumerate(active)}
-    return {"batch": batch, "seed": seed, "paths": paths, "active": list(active), "engine": str(res.engine), "key": tag,
-            "parts": parts}
+    """One batch of the active candidates, one population per controller structure, every one on
+    the batch's noise: the record every rank folds."""
+    parts, engine, rerun = {}, "", 0
+    for group in structure_groups(designs, active):
+        gains = [designs[i].gains for i in group]
+        pop = Gains.stack(gains, kb_default=scenario.kb) if len(group) > 1 else gains[0]
+        sc = designs[group[0]].scenario(scenario)
+        with torch.no_grad(), warnings.catch_warnings():
+            # The infeasibility (if overridden) is reported once, in the report's warnings.
+            warnings.simplefilter("ignore", ScenarioWarning)
+            if s.screened:
+                res, n64 = simulate_screened(sc, pop, paths=paths, seed=seed, t_final=t_final, dt=dt,
+                                             margin=s.screen_margin, brownian_bridge=s.brownian_bridge,
+                                             compile=s.compile)
+                rerun += n64
+            else:
+                res = cfc_torch.simulate(sc, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed, dtype=dtype,
+                                         record_every=None, brownian_bridge=s.brownian_bridge, compile=s.compile)
+        parts.update({str(i): asdict(_Part.of(res, slot if len(group) > 1 else None, keep))
+                      for slot, i in enumerate(group)})
+        engine = str(res.engine)
+    return {"batch": batch, "seed": seed, "paths": paths, "active": list(active), "engine": engine, "key": tag,
+            "parts": parts, "rerun_f64": rerun}
+
+
+def as_designs(scenario: Scenario, candidates: list[Gains | Design]) -> list[Design]:
+    """Candidates as designs: bare gains are in the scenario's own controller structure."""
+    return [c if isinstance(c, Design) else Design(gains=c, variant=scenario.options.variant) for c in candidates]
 
 
 class _Tally:
@@ -380,6 +451,7 @@ class _Tally:
         self.stopped = [False] * count
         self.seeds: list[int] = []
         self.engine = ""
+        self.rerun = 0  # paths re-run in float64 by the screen
         self.done = 0
 
     def fold(self, rec: dict[str, Any], where: str = "") -> None:
@@ -391,6 +463,7 @@ class _Tally:
             self.acc[i].fold(_Part(**rec["parts"][str(i)]))
         self.seeds.append(rec["seed"])
         self.engine = rec["engine"]
+        self.rerun += rec.get("rerun_f64", 0)
         self.done += rec["paths"]
         s = self.s
         if s.early_stop:
@@ -451,7 +524,7 @@ def _open_ledger(ledger: str | os.PathLike | None, key: dict[str, Any], role: st
 
 def verify_population(
     scenario: Scenario,
-    candidates: list[Gains],
+    candidates: list[Gains | Design],
     settings: VerificationSettings = VerificationSettings(),
     *,
     progress: Callable[[int, int], None] | None = None,
@@ -462,7 +535,9 @@ def verify_population(
 
     Args:
         scenario: the scenario (refused if infeasible unless settings.allow_infeasible).
-        candidates: gains without population dimension.
+        candidates: gains without population dimension (in the scenario's controller
+            structure), or `cfc_torch.Design`s (gains with their own structure): candidates of
+            one structure run as one population, every structure on the same noise.
         settings: see VerificationSettings.
         progress: called as progress(paths_done, paths_total) after each batch.
         group: a torch.distributed process group to share the batches with (None: the default
@@ -485,7 +560,8 @@ def verify_population(
         raise ValueError("verify_population needs at least one candidate")
     dtype = torch.float64 if s.dtype == "float64" else torch.float32
     conf = s.effective_confidence
-    key = verification_key(scenario, candidates, s, t_final=t_final, dt=dt)
+    designs = as_designs(scenario, candidates)
+    key = verification_key(scenario, designs, s, t_final=t_final, dt=dt)
     tag = key_id(key)
     book, replay = _open_ledger(ledger, key, s.role, group)
     tally = _Tally(scenario.n, len(candidates), s)
@@ -501,7 +577,7 @@ def verify_population(
         progress(tally.done, s.paths)  # 0, or where the ledger stopped
 
     def simulate(b: int, active: list[int]) -> dict[str, Any]:
-        return _simulate_batch(scenario, candidates, active, batch=b, seed=seeds[b],
+        return _simulate_batch(scenario, designs, active, batch=b, seed=seeds[b],
                                paths=min(s.batch, s.paths - b * s.batch), t_final=t_final, dt=dt, dtype=dtype, s=s,
                                keep=keep, tag=tag)
 
@@ -520,15 +596,18 @@ def verify_population(
             metrics=a.metrics(), bridge_expected_extra=a.bridge, seeds=list(seeds_used[: math.ceil(a.paths / s.batch)]),
             batch=s.batch, t_final=float(t_final), dt=float(dt), dtype=s.dtype, role=s.role, early_stopped=stopped[i],
             warnings=list(reasons), wall_s=wall, engine=engine, tail_probability=a.tail(), worst_ratios=a.top(10),
-            worst_ratio_cvar=a.cvar(s.cvar_beta),
+            worst_ratio_cvar=a.cvar(s.cvar_beta), precision="screened" if s.screened else "exact",
+            float64_reruns=tally.rerun,
+            rerun_pass_probability=cfc_torch.pass_probability(a.k, a.paths, a.paths, s.level, s.confidence)
+            if a.paths else None,
         ))
     return out
 
 
-def verify(scenario: Scenario, gains: Gains, settings: VerificationSettings = VerificationSettings(), *,
+def verify(scenario: Scenario, gains: Gains | Design, settings: VerificationSettings = VerificationSettings(), *,
            progress: Callable[[int, int], None] | None = None, group: Any = None,
            ledger: str | os.PathLike | None = None) -> VerificationReport:
     """Verify one candidate (see verify_population)."""
-    if gains.population is not None:
+    if (gains.gains if isinstance(gains, Design) else gains).population is not None:
         raise ValueError("verify takes one candidate; use verify_population for several")
     return verify_population(scenario, [gains], settings, progress=progress, group=group, ledger=ledger)[0]

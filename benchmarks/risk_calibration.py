@@ -1,0 +1,267 @@
+"""How well the tuner's in-loop risk estimate predicts the true violation rate (docs/risk_calibration.md).
+
+For designs of paper example 1 whose rates span ~3e-5 to ~3e-3 (the shipped tuned design of the
+paper's structure with c_1 scaled, and the integral-action variant at raised gains), this runs
+
+- a ground truth: `--truth-paths` held-out paths of 30 s per design (default 100,000), counted;
+- `--batches` independent check batches of `--check-paths` paths (default 10 of 3,000, the
+  tuner's check size), keeping every path's worst constraint ratio
+  W = max_i max_t max(|x_i|/kc_i, |ξ_i|/kb_i) (inf for a failed path),
+
+and evaluates each tail estimator on each check batch: log10(estimate / truth), its median and
+spread per design, and the figure of estimate against truth. Paths run in float32 with float64
+re-runs near the bounds (tuning.screen), so every count is float64's. Designs of one controller
+structure run as one population on the same noise. Batches go to JSON-lines ledgers under
+--out (tuning.ledger): a killed or interrupted run continues where it stopped, with the same
+numbers, when started again with the same arguments.
+
+    python benchmarks/risk_calibration.py --out benchmarks/results/risk_calibration   # ~1.5 h on one core
+    python benchmarks/risk_calibration.py --out ... --report-only                      # from the ledgers
+
+Estimators (see `estimators`): the exponential peaks-over-threshold rule of
+cfc_torch.tail_exceedance (k = n/25, the tuner's before), the generalised Pareto tail with a
+fitted shape (cfc_torch.stats.gpd_exceedance, maximum likelihood, k = n/25 and n/10), and the
+plain fraction k/n for reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))
+
+import cfc_torch as C  # noqa: E402
+from cfc_torch.stats import gpd_exceedance, tail_exceedance, tail_k  # noqa: E402
+from tuning.ledger import Ledger  # noqa: E402
+from tuning.screen import simulate_screened, worst_ratio  # noqa: E402
+from tuning.seeds import seed_for  # noqa: E402
+
+RUN_SEED = 40  # owns cfc_torch noise seeds [40e6, 41e6): no shipped run uses them
+RES = ROOT / "examples" / "results"
+
+
+def designs() -> dict[str, tuple[C.Scenario, C.Gains]]:
+    """name -> (scenario, gains): the paper's structure along c_1, and the integral-action variant."""
+    ex1 = C.presets.paper_example_1()
+    tuned = C.load_design((RES / "paper_example_1_tuned.json").read_text()).gains
+    out = {}
+    for f in (0.8, 0.95, 1.05, 1.15, 1.25, 1.35):
+        c = tuned.c.clone()
+        c[0] *= f
+        out[f"paper structure, c_1 x {f:g}"] = (ex1, dataclasses.replace(tuned, c=c))
+    integral = C.load_design((RES / "paper_example_1_integral_tuned.json").read_text())
+    sc_i = integral.scenario(ex1)
+    for f in (1.6, 1.9):
+        c = integral.gains.c.clone()
+        c[0] *= f
+        out[f"integral action, c_1 x {f:g}"] = (sc_i, dataclasses.replace(integral.gains, c=c))
+    return out
+
+
+def groups(ds: dict[str, tuple[C.Scenario, C.Gains]]) -> list[list[str]]:
+    """Design names grouped by controller structure (one population each)."""
+    out: dict[object, list[str]] = {}
+    for name, (sc, _) in ds.items():
+        out.setdefault(sc.options.variant, []).append(name)
+    return list(out.values())
+
+
+def _batch(ds, names, seed: int, paths: int, keep_ratios: bool) -> dict:
+    sc = ds[names[0]][0]
+    pop = C.Gains.stack([ds[n][1] for n in names])
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", C.ScenarioWarning)
+        res, rerun = simulate_screened(sc, pop, paths=paths, seed=seed, t_final=sc.t_final, dt=sc.dt, compile=True)
+    W = torch.where(res.failed, torch.full_like(worst_ratio(res), math.inf), worst_ratio(res))
+    out = {}
+    for p, name in enumerate(names):
+        rec = {"k": int(res.violated[p].sum()), "failed": int(res.failed[p].sum()), "n": paths}
+        if keep_ratios:
+            rec["W"] = sorted((float(v) for v in W[p]), reverse=True)[: max(600, rec["k"] + 1)]
+        out[name] = rec
+    return {"rerun_f64": rerun, "designs": out}
+
+
+def run_role(ds, out: Path, role: str, batches: int, paths: int, keep_ratios: bool,
+             simulate: bool = True) -> dict[str, list[dict]]:
+    """Simulate the role's batches the ledgers lack (unless not simulate), then read back up to
+    `batches` of them: {design: [per-batch record]}."""
+    per: dict[str, list[dict]] = {n: [] for n in ds}
+    for names in groups(ds):
+        tag = "integral" if ds[names[0]][0].options.variant is not None else "paper"
+        key = {"benchmark": "risk_calibration", "role": role, "designs": {n: ds[n][1].to_dict() for n in names},
+               "variant": None if ds[names[0]][0].options.variant is None else ds[names[0]][0].options.variant.to_dict(),
+               "paths": paths, "run_seed": RUN_SEED, "keep_ratios": keep_ratios, "torch": torch.__version__,
+               "cfc_torch": C.__version__}
+        book = Ledger.open(out / f"{role}-{tag}.jsonl", json.loads(json.dumps(key)))
+        t0 = time.perf_counter()
+        for j in range(len(book.records), batches if simulate else 0):
+            rec = _batch(ds, names, seed_for(RUN_SEED, "verify" if role == "truth" else "check", j), paths, keep_ratios)
+            book.append({"batch": j, **rec})
+            print(f"  {role} {tag}: batch {j + 1}/{batches} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        for rec in book.records[:batches]:
+            for n in names:
+                per[n].append(rec["designs"][n])
+    return per
+
+
+def estimators(W: list[float], n: int) -> dict[str, float]:
+    """Each estimator's P(W >= 1) from one check batch's largest worst ratios (sorted, largest first)."""
+    k25 = tail_k(n)
+    return {
+        "exponential POT, k = n/25": tail_exceedance(W[: max(k25 + 1, sum(v >= 1 for v in W))], n, k=k25),
+        "GPD fitted shape, k = n/25": gpd_exceedance(W, n, k=k25),
+        "GPD fitted shape, k = n/10": gpd_exceedance(W, n, k=max(10, n // 10)),
+        "plain fraction": sum(v >= 1 for v in W) / n,
+    }
+
+
+def report(ds, truth: dict[str, list[dict]], checks: dict[str, list[dict]]) -> dict:
+    rows = {}
+    for name in ds:
+        k = sum(r["k"] for r in truth[name])
+        n = sum(r["n"] for r in truth[name])
+        rate = k / n
+        lo = 0.0 if k == 0 else _beta_ppf(0.025, k, n - k + 1)
+        hi = _beta_ppf(0.975, k + 1, n - k)
+        per_est: dict[str, list[float]] = {}
+        for rec in checks[name]:
+            for est, val in estimators(rec["W"], rec["n"]).items():
+                per_est.setdefault(est, []).append(val)
+        summary = {}
+        for est, vals in per_est.items():
+            logs = sorted(math.log10(max(v, 1e-12) / rate) if rate > 0 else math.nan for v in vals)
+            summary[est] = {"estimates": vals, "median_log10_ratio": _median(logs),
+                            "spread_log10_ratio": [logs[len(logs) // 10], logs[-1 - len(logs) // 10]],
+                            "median_ratio": 10 ** _median(logs)}
+        rows[name] = {"truth": {"violations": k, "paths": n, "rate": rate, "ci95": [lo, hi]},
+                      "check_batches": len(checks[name]), "check_paths": checks[name][0]["n"], "estimators": summary}
+    return rows
+
+
+def _median(xs: list[float]) -> float:
+    xs = sorted(xs)
+    m = len(xs) // 2
+    return xs[m] if len(xs) % 2 else 0.5 * (xs[m - 1] + xs[m])
+
+
+def _beta_ppf(q: float, a: float, b: float) -> float:
+    """The q-quantile of Beta(a, b) by bisection on its CDF (regularised incomplete beta by a continued fraction)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _betainc(a, b, mid) < q:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    lbt = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+    if x < (a + 1) / (a + b + 2):
+        return math.exp(lbt) * _cf(a, b, x) / a
+    return 1.0 - math.exp(lbt) * _cf(b, a, 1 - x) / b
+
+
+def _cf(a: float, b: float, x: float) -> float:
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 500):
+        for num in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                    -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + num * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + num / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < 1e-14:
+            break
+    return h
+
+
+def plot(rows: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 5.5))
+    markers = dict(zip(next(iter(rows.values()))["estimators"], "os^vx"))
+    for e, mk in markers.items():
+        xs, ys, lo, hi = [], [], [], []
+        for r in rows.values():
+            rate = r["truth"]["rate"]
+            if rate <= 0:
+                continue
+            vals = sorted(max(v, 1e-8) for v in r["estimators"][e]["estimates"])
+            xs.append(rate)
+            ys.append(vals[len(vals) // 2])
+            lo.append(vals[len(vals) // 10])
+            hi.append(vals[-1 - len(vals) // 10])
+        ax.errorbar(xs, ys, yerr=[[y - a for y, a in zip(ys, lo)], [b - y for y, b in zip(ys, hi)]], fmt=mk,
+                    label=e, capsize=3, alpha=0.8)
+    t = [1e-5, 1e-2]
+    ax.plot(t, t, "k-", lw=0.8, label="estimate = truth")
+    ax.fill_between(t, [v / 1.5 for v in t], [v * 1.5 for v in t], color="0.85", label="within x 1.5")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("true violation rate (ground truth, held-out paths)")
+    ax.set_ylabel("estimate from one check batch (median, 10-90 % over batches)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True, help="folder for the ledgers, results.json and the figure")
+    ap.add_argument("--truth-paths", type=int, default=100_000)
+    ap.add_argument("--batches", type=int, default=10, help="check batches per design")
+    ap.add_argument("--check-paths", type=int, default=3000)
+    ap.add_argument("--batch", type=int, default=1000, help="paths per simulate call of the ground truth")
+    ap.add_argument("--report-only", action="store_true", help="no simulation: report the ledgers' batches")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    ds = designs()
+    t0 = time.perf_counter()
+    nb = math.ceil(args.truth_paths / args.batch)
+    sim = not args.report_only
+    checks = run_role(ds, args.out, "check", args.batches, args.check_paths, keep_ratios=True, simulate=sim)
+    truth = run_role(ds, args.out, "truth", nb, args.batch, keep_ratios=False, simulate=sim)
+    rows = report(ds, truth, checks)
+    for name, r in rows.items():
+        t = r["truth"]
+        print(f"{name:34s} truth {t['violations']}/{t['paths']} = {t['rate']:.2e}")
+        for est, e in r["estimators"].items():
+            print(f"    {est:30s} median x {e['median_ratio']:.2f}, log10 spread {e['spread_log10_ratio'][0]:+.2f} .. "
+                  f"{e['spread_log10_ratio'][1]:+.2f}")
+    payload = {"command": "python benchmarks/risk_calibration.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+               "truth_paths": args.truth_paths, "check_batches": args.batches, "check_paths": args.check_paths,
+               "run_seed": RUN_SEED, "wall_s": time.perf_counter() - t0, "designs": rows}
+    (args.out / "results.json").write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    plot(rows, args.out / "calibration.png")
+    return payload
+
+
+if __name__ == "__main__":
+    main()
