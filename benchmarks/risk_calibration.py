@@ -20,8 +20,10 @@ numbers, when started again with the same arguments.
 
 Estimators (see `estimators`): the exponential peaks-over-threshold rule of
 cfc_torch.tail_exceedance (k = n/25, the tuner's before), the generalised Pareto tail with a
-fitted shape (cfc_torch.stats.gpd_exceedance, maximum likelihood, k = n/25 and n/10), and the
-plain fraction k/n for reference.
+fitted shape (cfc_torch.stats.gpd_exceedance, maximum likelihood, k = n/25 and n/10), the plain
+fraction k/n for reference, and importance sampling of the Wiener increments (benchmarks/rare_events.py:
+a mean shift per 1 s window fitted by the cross-entropy method, in a defensive mixture with the
+nominal noise), on as many paths per estimate as a check batch has.
 """
 
 from __future__ import annotations
@@ -40,9 +42,11 @@ import torch
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(HERE))
 
 import cfc_torch as C  # noqa: E402
 from cfc_torch.stats import gpd_exceedance, tail_exceedance, tail_k  # noqa: E402
+import rare_events  # noqa: E402
 from tuning.ledger import Ledger  # noqa: E402
 from tuning.screen import simulate_screened, worst_ratio  # noqa: E402
 from tuning.seeds import seed_for  # noqa: E402
@@ -104,9 +108,15 @@ def run_role(ds, out: Path, role: str, batches: int, paths: int, keep_ratios: bo
                "variant": None if ds[names[0]][0].options.variant is None else ds[names[0]][0].options.variant.to_dict(),
                "paths": paths, "run_seed": RUN_SEED, "keep_ratios": keep_ratios, "torch": torch.__version__,
                "cfc_torch": C.__version__}
-        book = Ledger.open(out / f"{role}-{tag}.jsonl", json.loads(json.dumps(key)))
+        path = out / f"{role}-{tag}.jsonl"
+        if not simulate:  # read only (another process may be appending): complete lines, nothing truncated
+            for rec in _read_complete(path, key)[:batches]:
+                for n in names:
+                    per[n].append(rec["designs"][n])
+            continue
+        book = Ledger.open(path, json.loads(json.dumps(key)))
         t0 = time.perf_counter()
-        for j in range(len(book.records), batches if simulate else 0):
+        for j in range(len(book.records), batches):
             rec = _batch(ds, names, seed_for(RUN_SEED, "verify" if role == "truth" else "check", j), paths, keep_ratios)
             book.append({"batch": j, **rec})
             print(f"  {role} {tag}: batch {j + 1}/{batches} ({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -114,6 +124,71 @@ def run_role(ds, out: Path, role: str, batches: int, paths: int, keep_ratios: bo
             for n in names:
                 per[n].append(rec["designs"][n])
     return per
+
+
+IS_WINDOW = 1000  # steps per shift window of the importance sampler (1 s)
+IS_ALPHA = 0.1  # share of nominal paths in the defensive mixture (weights at most 1/α)
+IS_CE_ITERATIONS = 3
+IS_ELITE = 0.1  # the cross-entropy elite: the top share of paths by worst ratio (or every violating path)
+
+
+def _is_batch(sc: C.Scenario, g: C.Gains, mu: torch.Tensor, seed: int, paths: int) -> tuple[torch.Tensor, ...]:
+    """One batch drawn from the defensive mixture: (ε' (steps, M, r), log w (M,), W (M,), violated (M,))."""
+    steps = round(sc.t_final / sc.dt)
+    eps = C.make_noise(steps, paths, sc.plant.r, seed=seed)
+    tilted = rare_events.shift(eps, mu, IS_WINDOW)
+    nominal = torch.arange(paths) < round(IS_ALPHA * paths)
+    eps_path = torch.where(nominal[None, :, None], eps, tilted)
+    del eps, tilted
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", C.ScenarioWarning)
+        res, _ = simulate_screened(sc, g, paths=paths, seed=None, t_final=sc.t_final, dt=sc.dt, compile=True,
+                                   noise=eps_path)
+    W = torch.where(res.failed, torch.full_like(worst_ratio(res), math.inf), worst_ratio(res))
+    return eps_path, rare_events.mixture_log_weight(eps_path, mu, IS_WINDOW, IS_ALPHA), W, res.violated
+
+
+def run_importance_sampling(ds, out: Path, batches: int, paths: int, simulate: bool = True) -> dict[str, list[dict]]:
+    """Per design: the cross-entropy fit of the shift (IS_CE_ITERATIONS batches), then `batches`
+    estimation batches; ledgered like the other roles. {design: [estimation batch record]}."""
+    per: dict[str, list[dict]] = {}
+    steps = round(next(iter(ds.values()))[0].t_final / next(iter(ds.values()))[0].dt)
+    windows = math.ceil(steps / IS_WINDOW)
+    for d_index, (name, (sc, g)) in enumerate(ds.items()):
+        key = {"benchmark": "risk_calibration", "role": "importance sampling", "design": name, "gains": g.to_dict(),
+               "variant": None if sc.options.variant is None else sc.options.variant.to_dict(), "paths": paths,
+               "window": IS_WINDOW, "alpha": IS_ALPHA, "ce_iterations": IS_CE_ITERATIONS, "elite": IS_ELITE,
+               "run_seed": RUN_SEED, "torch": torch.__version__, "cfc_torch": C.__version__}
+        book = Ledger.open(out / f"is-{d_index}.jsonl", json.loads(json.dumps(key)))
+        t0 = time.perf_counter()
+        total = IS_CE_ITERATIONS + batches
+        for j in range(len(book.records), total if simulate else 0):
+            mu = torch.zeros(windows, sc.plant.r, dtype=torch.float64) if j == 0 else \
+                torch.tensor(book.records[min(j, IS_CE_ITERATIONS) - 1]["mu"], dtype=torch.float64)
+            eps_path, log_w, W, hit = _is_batch(sc, g, mu, seed_for(RUN_SEED, "check", 1000 + 100 * d_index + j), paths)
+            est, se = rare_events.is_estimate(log_w, hit)
+            rec = {"batch": j, "estimate": est, "stderr": se, "hits": int(hit.sum()), "n": paths}
+            if j < IS_CE_ITERATIONS:  # a cross-entropy step: elites above a level that rises to the bound
+                level = min(1.0, float(torch.quantile(torch.where(torch.isfinite(W), W, torch.full_like(W, 1e9)),
+                                                      1.0 - IS_ELITE)))
+                rec["level"] = level
+                rec["mu"] = rare_events.ce_update(eps_path, log_w, W >= level, IS_WINDOW).tolist()
+            book.append(rec)
+            print(f"  importance sampling {name}: batch {j + 1}/{total} estimate {est:.3g} ± {se:.2g} "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        per[name] = [r for r in book.records[IS_CE_ITERATIONS:IS_CE_ITERATIONS + batches]]
+    return per
+
+
+def _read_complete(path: Path, key: dict) -> list[dict]:
+    """The batch records of a ledger file, read without writing to it (a torn last line is skipped)."""
+    if not path.exists():
+        return []
+    lines = path.read_bytes().split(b"\n")[:-1]
+    header = json.loads(lines[0]) if lines else {}
+    if header.get("key") != json.loads(json.dumps(key)):
+        raise SystemExit(f"{path} belongs to other settings; give another --out")
+    return [json.loads(line) for line in lines[1:]]
 
 
 def estimators(W: list[float], n: int) -> dict[str, float]:
@@ -127,7 +202,8 @@ def estimators(W: list[float], n: int) -> dict[str, float]:
     }
 
 
-def report(ds, truth: dict[str, list[dict]], checks: dict[str, list[dict]]) -> dict:
+def report(ds, truth: dict[str, list[dict]], checks: dict[str, list[dict]],
+           sampled: dict[str, list[dict]] | None = None) -> dict:
     rows = {}
     for name in ds:
         k = sum(r["k"] for r in truth[name])
@@ -139,6 +215,8 @@ def report(ds, truth: dict[str, list[dict]], checks: dict[str, list[dict]]) -> d
         for rec in checks[name]:
             for est, val in estimators(rec["W"], rec["n"]).items():
                 per_est.setdefault(est, []).append(val)
+        if sampled and sampled.get(name):
+            per_est[f"importance sampling (CE shift, α = {IS_ALPHA:g})"] = [r["estimate"] for r in sampled[name]]
         summary = {}
         for est, vals in per_est.items():
             logs = sorted(math.log10(max(v, 1e-12) / rate) if rate > 0 else math.nan for v in vals)
@@ -239,16 +317,21 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--check-paths", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=1000, help="paths per simulate call of the ground truth")
     ap.add_argument("--report-only", action="store_true", help="no simulation: report the ledgers' batches")
+    ap.add_argument("--no-importance-sampling", action="store_true", help="leave the importance sampler out")
+    ap.add_argument("--roles", default="check,truth,is", help="which batches to simulate (the others are read from "
+                    "the ledgers): check, truth, is (importance sampling); two processes can split them")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     ds = designs()
     t0 = time.perf_counter()
     nb = math.ceil(args.truth_paths / args.batch)
-    sim = not args.report_only
-    checks = run_role(ds, args.out, "check", args.batches, args.check_paths, keep_ratios=True, simulate=sim)
-    truth = run_role(ds, args.out, "truth", nb, args.batch, keep_ratios=False, simulate=sim)
-    rows = report(ds, truth, checks)
+    roles = set() if args.report_only else set(args.roles.split(","))
+    checks = run_role(ds, args.out, "check", args.batches, args.check_paths, keep_ratios=True, simulate="check" in roles)
+    truth = run_role(ds, args.out, "truth", nb, args.batch, keep_ratios=False, simulate="truth" in roles)
+    sampled = None if args.no_importance_sampling else run_importance_sampling(ds, args.out, args.batches,
+                                                                              args.check_paths, simulate="is" in roles)
+    rows = report(ds, truth, checks, sampled)
     for name, r in rows.items():
         t = r["truth"]
         print(f"{name:34s} truth {t['violations']}/{t['paths']} = {t['rate']:.2e}")

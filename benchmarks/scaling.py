@@ -44,7 +44,8 @@ def _worker(a: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     import cfc_torch
     from tuning import distributed
-    from tuning.cli import _allow_recompiles, load_gains_file
+    from tuning.job import load_gains_file
+    from tuning.process import allow_recompiles
     from tuning.verify import VerificationSettings, verify_population
 
     distributed.setup()
@@ -52,7 +53,7 @@ def _worker(a: argparse.Namespace) -> None:
     gains, _ = load_gains_file(Path(a.gains), scenario.n)
     vs = VerificationSettings(paths=a.paths, batch=a.batch, t_final=a.horizon, dt=scenario.dt, compile=a.compile,
                               seed=a.seed)
-    _allow_recompiles(a.compile)
+    allow_recompiles(a.compile)
     warm = VerificationSettings(paths=a.batch * distributed.world_size(), batch=a.batch, t_final=0.05,
                                 dt=scenario.dt, compile=a.compile, seed=a.seed)
     verify_population(scenario, [gains], warm)  # compiles this batch shape on every rank

@@ -45,7 +45,7 @@ from pathlib import Path
 import torch
 
 import cfc_torch
-from tuning.cli import load_gains_file
+from tuning.job import load_gains_file
 from tuning.io import atomic_write_text, write_json
 from tuning.seeds import seed_for
 from tuning.sensitivity import student_t_quantile

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 import cfc_torch
-from tuning.cli import load_gains_file
+from tuning.job import load_gains_file
 from tuning.io import write_json
 from tuning.plots import plot_paper_figures
 from tuning.seeds import seed_for

@@ -11,6 +11,9 @@ from pathlib import Path
 import pytest
 
 from tuning import cli
+from tuning import job as tuning_job
+from tuning.cli import tune as tune_cli
+from tuning.cli.parsers import as_request, tune_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "results" / "paper_gains_example_1.json"
@@ -116,6 +119,8 @@ _BAD_TUNE_FLAGS = [
     (["--box", "kb=0.1"], "--box kb=0.1: give NAME=LO,HI with 0 < LO < HI"),
     (["--box", "kb=4,0.1"], "--box kb=4,0.1: give NAME=LO,HI"),
     (["--horizon", "30", "--tune-horizon", "10", "--dt", "0.003"], "minibatch horizon 10 s .* not a whole number"),
+    *[(["--tune", "c,kb", "--kb-edge", value], f"--kb-edge {value}: kb_edge = .*; give the fraction .* in \\(0, 1\\]")
+      for value in ("0", "2", "-1", "nan")],
 ]
 
 
@@ -324,7 +329,7 @@ def test_ctrl_c_outside_the_tuner_handlers_is_reported_not_raised(tmp_path, monk
     def run_job(*args, **kwargs):
         raise KeyboardInterrupt  # e.g. before the tuner's own handlers are in place
 
-    monkeypatch.setattr(cli, "run_job", run_job)
+    monkeypatch.setattr(tune_cli, "run_job", run_job)
     out = tmp_path / "run"
     assert cli.tune_main([*TINY, "--out", str(out)]) == 130
     err = capsys.readouterr().err
@@ -339,6 +344,7 @@ def test_ctrl_c_outside_the_tuner_handlers_is_reported_not_raised(tmp_path, monk
 _CAUGHT_IN_EXEC = """
 import sys
 from tuning import cli
+from tuning.cli import tune as tune_cli
 from tuning.optimise import TuningInterrupted
 
 def run_job(*args, **kwargs):  # a Ctrl-C landing in an exec of a string, caught as the tuner does
@@ -347,7 +353,7 @@ def run_job(*args, **kwargs):  # a Ctrl-C landing in an exec of a string, caught
     except KeyboardInterrupt:
         raise TuningInterrupted(0, "ckpt.pt") from None
 
-cli.run_job = run_job
+tune_cli.run_job = run_job
 sys.exit(cli.tune_main(sys.argv[1:]))
 """
 
@@ -356,7 +362,8 @@ def test_interrupt_caught_inside_exec_still_exits_130(tmp_path):
     """`python -m` of the CLI exits 130 after an interrupt even if it landed inside an exec.
 
     CPython sets its unhandled-KeyboardInterrupt flag when a KeyboardInterrupt leaves an exec of a
-    string, caught or not, and a `-m` run then dies of SIGINT (returncode -2); `_interrupted` clears it.
+    string, caught or not, and a `-m` run then dies of SIGINT (returncode -2); `tuning.cli.exits.interrupted`
+    clears it.
     """
     (tmp_path / "ctrl_c_in_exec.py").write_text(_CAUGHT_IN_EXEC)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(Path(__file__).parents[1])]))
@@ -409,7 +416,7 @@ def test_ctrl_c_while_the_input_is_read_exits_130(tmp_path, monkeypatch, capsys,
     def load_config(path):  # e.g. a Ctrl-C while a plant module imports
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "load_config", load_config)
+    monkeypatch.setattr(tuning_job, "load_config", load_config)
     cfg = tmp_path / "c.toml"
     cfg.write_text("")
     assert cli.tune_main([*TINY, "--config", str(cfg), "--out", str(tmp_path / "run")]) == 130
@@ -422,5 +429,101 @@ def test_box_flag_sets_the_search_box_over_the_config(tmp_path):
     cfg = tmp_path / "box.toml"
     cfg.write_text('[scenario]\npreset = "paper-example-1"\n[box]\nkb = [0.2, 3.0]\nzeta = [2.0, 500.0]\n')
     argv = ["--config", str(cfg), "--tune", "c,zeta,kb", "--box", "kb=0.1,4", "--out", str(tmp_path / "run")]
-    job = cli._build_job(cli._tune_parser().parse_args(argv), argv)
+    job = tuning_job.tune_job(as_request(tuning_job.TuneRequest, tune_parser().parse_args(argv)), argv)
     assert job.space.box["kb"] == (0.1, 4.0) and job.space.box["zeta"] == (2.0, 500.0)
+
+
+# ---------------------------------------------------------------------------- inputs refused up front
+ROOT_EXAMPLES = ROOT / "examples"
+
+
+def _negative_kb_config(tmp_path: Path) -> Path:
+    """examples/custom_plant.toml with kb_1's offset -1: the scenario's barrier is undefined from t = 0."""
+    text = (ROOT_EXAMPLES / "custom_plant.toml").read_text()
+    assert "offset = [1.0, 2.0]" in text
+    text = text.replace("offset = [1.0, 2.0]", "offset = [-1.0, 2.0]").replace(
+        '"custom_plant.py:', f'"{ROOT_EXAMPLES / "custom_plant.py"}:')
+    cfg = tmp_path / "negative_kb.toml"
+    cfg.write_text(text)
+    return cfg
+
+
+SMALL = ["--iterations", "1", "--paths", "4", "--horizon", "0.05", "--check-paths", "4", "--verify-paths", "4",
+         "--verify-batch", "4", "--no-progress", "--no-compile"]
+
+
+def test_allow_infeasible_runs_a_configs_negative_barrier_offset_unverified(tmp_path, capsys):
+    cfg = _negative_kb_config(tmp_path)
+    out = tmp_path / "run"
+    assert cli.tune_main(["--config", str(cfg), "--out", str(out), *SMALL]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: scenario 'custom-pendulum' is infeasible") and "--allow-infeasible" in err
+    assert not out.exists()
+    assert cli.tune_main(["--config", str(cfg), "--out", str(out), *SMALL, "--allow-infeasible"]) == 3
+    data = json.loads((out / "gains.json").read_text())
+    assert data["verified"] is False and "infeasible" in data["verification"]["reason"]
+    assert "kb_1(t) reaches -1 <= 0" in data["verification"]["reason"]
+    gains = tmp_path / "g.json"
+    gains.write_text(json.dumps({"c": [3.0, 3.0], "a": 2.0, "gamma": 1.0, "sigma": 0.1, "zeta": 20.0}))
+    verify = [str(gains), "--config", str(cfg), "--horizon", "0.05", "--paths", "4", "--batch", "4", "--no-progress",
+              "--no-compile"]
+    capsys.readouterr()
+    assert cli.verify_main(verify) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: scenario 'custom-pendulum' is infeasible") and "cfc-verify:" not in err
+    assert "--allow-infeasible" in err and "dataclasses.replace" not in err
+    assert cli.verify_main([*verify, "--allow-infeasible", "--json", str(tmp_path / "v.json")]) == 3
+    rep = json.loads((tmp_path / "v.json").read_text())["reports"]["gains"]
+    assert rep["verified"] is False and rep["paths"] == 4 and "infeasible" in rep["reason"]
+
+
+def test_a_gains_file_with_a_negative_kb_offset_is_refused_naming_the_file(tmp_path, capsys, no_simulation):
+    design = json.loads(_gains_json())
+    design["kb"] = {"offset": [-1.0, 5.0, 6.0], "amplitude": [0.0, 0.0, 0.0], "omega": [1.0, 1.0, 1.0]}
+    path = tmp_path / "negative_kb.json"
+    path.write_text(json.dumps(design))
+    out = tmp_path / "run"
+    cases = [(cli.verify_main, [str(path), "--preset", "paper-example-1", "--no-progress"]),
+             (cli.verify_main, [str(path), "--preset", "paper-example-1", "--no-progress", "--allow-infeasible"]),
+             (cli.tune_main, [*TINY, "--start", str(path), "--out", str(out)]),
+             (cli.tune_main, [*TINY, "--reference", f"mine={path}", "--out", str(out)])]
+    for main, args in cases:
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {path}: the gains' kb_1(t) reaches -1 <= 0"), err
+        assert "offset above the sum of its |amplitude|" in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("env", [{"WORLD_SIZE": "2"}, {"WORLD_SIZE": "2", "RANK": "0"}])
+def test_world_size_without_a_launcher_exits_2(tmp_path, capsys, monkeypatch, no_simulation, safe_gains, env):
+    for name in ("WORLD_SIZE", "RANK", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    missing = [n for n in ("RANK", "MASTER_ADDR", "MASTER_PORT") if n not in env]
+    for main, args in ((cli.tune_main, [*TINY, "--out", str(tmp_path / "run")]),
+                       (cli.verify_main, [str(safe_gains), "--preset", "paper-example-1", "--no-progress"])):
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: WORLD_SIZE = '2', but {', '.join(missing)} ") and "torchrun" in err, err
+        assert "unset WORLD_SIZE" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_half_written_checkpoint_exits_2_naming_the_file_and_the_fix(tmp_path, capsys, no_simulation):
+    # A checkpoint of this size cut in half makes torch's reader fail with an OSError (EINVAL).
+    import torch
+
+    from tuning.io import save_checkpoint
+
+    out = tmp_path / "run"
+    ckpt = out / "checkpoint.pt"
+    save_checkpoint(ckpt, {"theta": torch.arange(3000.0), "history": [{"cost": 1.0}] * 20, "phase": "tuning"})
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(data[: len(data) // 2])
+    for mode in (["--resume"], ["--resume", "auto"]):
+        assert cli.tune_main([*TINY, "--out", str(out), *mode]) == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.startswith(f"error: {ckpt} is not a readable checkpoint (cut short or damaged"), err
+        assert err.endswith("delete it to start afresh, or pick a new --out"), err

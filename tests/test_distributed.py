@@ -158,6 +158,21 @@ def test_single_process_answers_rank_0_of_1(monkeypatch):
     assert distributed.path_slice(7) == slice(0, 7)
 
 
+@pytest.mark.parametrize("present", [(), ("RANK",), ("RANK", "MASTER_ADDR")])
+def test_world_size_without_the_rest_of_a_launch_is_refused(monkeypatch, present):
+    for name in ("WORLD_SIZE", "RANK", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    for name in present:
+        monkeypatch.setenv(name, "0" if name == "RANK" else "127.0.0.1")
+    missing = [n for n in ("RANK", "MASTER_ADDR", "MASTER_PORT") if n not in present]
+    with pytest.raises(distributed.LaunchError, match=f"WORLD_SIZE = '4', but {', '.join(missing)} (is|are) not set"
+                       ".*torchrun --standalone --nproc_per_node=4 .*or unset WORLD_SIZE"):
+        distributed.setup()
+    monkeypatch.setenv("WORLD_SIZE", "1")  # one process, as asked: nothing to refuse
+    assert not distributed.setup() and distributed.world_size() == 1
+
+
 def test_timeout_env_is_checked(monkeypatch):
     monkeypatch.setenv(distributed.ENV_TIMEOUT, "soon")
     with pytest.raises(distributed.LaunchError, match="CFC_DIST_TIMEOUT = 'soon'"):
@@ -177,7 +192,7 @@ def test_importing_tuning_initialises_no_process_group():
 def test_the_kept_worst_ratios_give_the_tail_and_top_of_all_paths(ex1):
     """Batches keep only their largest ratios; the tail estimate and top 10 are those of every path."""
     hot = cfc_torch.Gains.uniform(3, c=20.0, a=2.0, gamma=1.0, sigma=0.1, zeta=20.0)  # most paths violate
-    s = VerificationSettings(paths=120, batch=40, t_final=0.2, seed=2)
+    s = VerificationSettings(paths=120, batch=40, t_final=0.2, seed=2, precision="exact")  # float64 ratios
     reps = verify_population(ex1, [SAFE, hot], s)
     worst: list[list[float]] = [[], []]
     for seed in s.seeds():

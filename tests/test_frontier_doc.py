@@ -67,7 +67,7 @@ def test_example_2_with_kb_table_is_the_shipped_run():
 def test_refined_design_is_the_one_its_verifications_ran_and_the_doc_quotes():
     import torch
 
-    from tuning.cli import load_gains_file
+    from tuning.job import load_gains_file
 
     data = json.loads((ROOT / "examples" / "results" / "paper_example_1_refined.json").read_text())
     gains, _ = load_gains_file(ROOT / "examples" / "results" / "paper_example_1_refined.json", 3)

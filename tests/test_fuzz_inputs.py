@@ -27,7 +27,7 @@ else:  # Python 3.10: the same parser, as the tomli package (a dependency there)
     import tomli as tomllib
 
 from cfc_torch import Gains, GainsError
-from tuning.cli import load_gains_file
+from tuning.job import load_gains_file
 from tuning.config import ConfigError, load_config, parse_config
 
 with warnings.catch_warnings():

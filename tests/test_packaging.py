@@ -105,6 +105,24 @@ def test_an_installed_wheel_finds_its_configs_with_importlib_resources(wheel, tm
     assert out.stdout.split() == ["ok", str(len(CONFIGS))]
 
 
+def test_the_console_scripts_name_the_command_line_entry_points(wheel):
+    import configparser
+    import importlib
+
+    with zipfile.ZipFile(wheel) as z:
+        name = next(n for n in z.namelist() if n.endswith(".dist-info/entry_points.txt"))
+        entry_points = configparser.ConfigParser()
+        entry_points.read_string(z.read(name).decode())
+        names = set(z.namelist())
+    scripts = dict(entry_points["console_scripts"])
+    assert set(scripts) == {"cfc-tune", "cfc-verify", "cfc-sensitivity"}, scripts
+    for script, target in scripts.items():
+        module, _, attr = target.partition(":")
+        assert module.startswith("tuning.cli"), (script, target)  # the command line is tuning/cli/
+        assert f"{module.replace('.', '/')}.py" in names or f"{module.replace('.', '/')}/__init__.py" in names
+        assert callable(getattr(importlib.import_module(module), attr)), target
+
+
 # ------------------------------------------------------------------------------ main.sh
 def _main_sh(tmp_path, cfc_tune: str, old_figure: bool = False):
     """scripts/main.sh run from a copy whose set-up does nothing, with a stand-in cfc-tune on PATH."""

@@ -165,9 +165,9 @@ def test_links_of_readme_and_docs_resolve():
 
 
 def _parsers():
-    from tuning.cli import _tune_parser, _verify_parser
+    from tuning.cli.parsers import tune_parser, verify_parser
 
-    return {"cfc-tune": _tune_parser(), "cfc-verify": _verify_parser()}
+    return {"cfc-tune": tune_parser(), "cfc-verify": verify_parser()}
 
 
 def test_cli_doc_lists_every_flag_with_its_help():
@@ -193,7 +193,7 @@ def test_cli_doc_toml_example_parses():
     # The TOML example of docs/cli.md is a valid config (its plant file is examples/custom_plant.py).
     import sys
 
-    from tuning.config import parse_config
+    from tuning.config import load_config, parse_config
 
     if sys.version_info >= (3, 11):
         import tomllib
@@ -202,8 +202,10 @@ def test_cli_doc_toml_example_parses():
     doc = (ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
     (example,) = re.findall(r"```toml\n(.*?)```", doc, flags=re.DOTALL)
     cfg = parse_config(tomllib.loads(example), where="docs/cli.md", base=ROOT / "examples")
-    assert cfg.scenario.n == 2 and cfg.tune == ["c", "a", "zeta", "kb"] and cfg.random_search == 50
-    assert cfg.tuner["risk"].target == 0.8
+    shipped = load_config(ROOT / "examples" / "custom_plant.toml")
+    assert cfg.scenario.n == shipped.scenario.n == 2
+    assert (cfg.tune, cfg.random_search, cfg.tuner, cfg.box) == (shipped.tune, shipped.random_search, shipped.tuner,
+                                                                   shipped.box)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,8 @@ import torch
 
 import cfc_torch as ct
 from tuning import sensitivity as S
+from tuning.cli import sensitivity as sens_cli
+from tuning.cli.parsers import sensitivity_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "results" / "paper_gains_example_1.json"
@@ -49,27 +51,60 @@ def test_parameters_list_zeta_m_only_when_the_gains_fix_it(ex1):
     assert [p.value for p in S.parameters(scalar, 3) if p.field == "c"] == [2.0, 2.0, 2.0]
 
 
-def test_autodiff_and_central_difference_agree_on_a_smooth_loop(ex1):
+SMOOTH = S.SensitivitySettings(paths=4, groups=2, t_final=0.3, fd_step=1e-4, seed=3)
+
+
+@pytest.fixture(scope="module")
+def smooth_report():
+    """Example 1 with the first-order filter (no sign() switching), 4 paths of 0.3 s in 2 groups."""
+    ex1 = ct.presets.paper_example_1()
+    sc = dataclasses.replace(ex1, command_filter=ct.FirstOrderFilter(tau=0.05))
+    return sc, S.sensitivity(sc, ex1.paper_gains, SMOOTH)
+
+
+def test_autodiff_and_central_difference_agree_on_a_smooth_loop(smooth_report):
     # The first-order filter has no sign() switching: every pathwise gradient must match the
     # central difference on the same noise (the remaining kinks, dead zone and running maxima,
     # are crossed by no path between p e^-h and p e^h at this step).
-    sc = dataclasses.replace(ex1, command_filter=ct.FirstOrderFilter(tau=0.05))
-    settings = S.SensitivitySettings(paths=4, groups=2, t_final=0.3, fd_step=1e-4, seed=3)
-    rep = S.sensitivity(sc, ex1.paper_gains, settings)
-    checked = 0
+    _, rep = smooth_report
+    checked = dict.fromkeys(S.METRICS, 0)
     for label, row in rep["sensitivity"].items():
         for name in S.METRICS:
             ad, fd = row[f"{name}_autodiff"], row[f"{name}_fd"]
             scale = max(abs(row_[f"{name}_fd"]) for row_ in rep["sensitivity"].values())
             assert ad == pytest.approx(fd, rel=1e-3, abs=1e-6 * scale), (label, name, ad, fd)
-            checked += abs(fd) > 1e-3 * scale
-    assert checked >= 6  # c_1..c_3 move all three metrics: the comparison is not between zeros
+            checked[name] += abs(fd) > 1e-3 * scale
+    # c_1..c_3 move every metric, the bias and the spread of e included: the comparison is not between zeros
+    assert min(checked.values()) >= 2, checked
     assert rep["sensitivity"]["zeta"]["rms_e_late"] == 0.0  # the first-order filter ignores ζ
+
+
+def test_pooled_bias_and_spread_are_result_metrics_on_the_same_noise(smooth_report):
+    # Group g runs on seed_for(seed, "verify", g): Result.metrics of those runs, pooled over the
+    # (equal-sized, all tracked) groups, gives the report's mean_e_late and sd_e_late.
+    from tuning.seeds import seed_for
+
+    sc, rep = smooth_report
+    assert rep["failed_paths"] == 0 and rep["group_sizes"] == [2, 2]
+    per = [ct.simulate(sc, sc.paper_gains, t_final=0.3, n_paths=2, seed=seed_for(3, "verify", g), record_every=None,
+                       dtype=torch.float64).metrics() for g in range(2)]
+    mean = sum(m["mean_e_late"] for m in per) / 2
+    ms = sum(m["rms_e_late"] ** 2 for m in per) / 2
+    got = rep["metrics"]
+    assert got["mean_e_late"]["value"] == pytest.approx(mean, rel=1e-10)
+    assert got["sd_e_late"]["value"] == pytest.approx(math.sqrt(ms - mean**2), rel=1e-10)
+    assert got["rms_e_late"]["value"] ** 2 == pytest.approx(got["mean_e_late"]["value"] ** 2
+                                                           + got["sd_e_late"]["value"] ** 2, rel=1e-12)
+    for m in per:  # each group's spread is Result.metrics' own sd_e_late
+        assert m["sd_e_late"] == pytest.approx(math.sqrt(m["rms_e_late"] ** 2 - m["mean_e_late"] ** 2), rel=1e-12)
+    for name in ("mean_e_late", "sd_e_late"):
+        lo, hi = got[name]["ci"]
+        assert lo <= got[name]["value"] <= hi and name in rep["definitions"]
 
 
 def _run_cli(tmp_path, *extra):
     out = tmp_path / "sens.json"
-    rc = S.main([str(PAPER), "--preset", "paper-example-1", "--paths", "4", "--groups", "2", "--horizon", "0.2",
+    rc = sens_cli.main([str(PAPER), "--preset", "paper-example-1", "--paths", "4", "--groups", "2", "--horizon", "0.2",
                  "--no-compile", "--no-progress", "--json", str(out), *extra])
     return rc, out
 
@@ -91,14 +126,23 @@ def test_cli_table_matches_its_json_and_the_plot_is_written(tmp_path, capsys):
             assert row[name] == row[f"{name}_fd" if switching else f"{name}_autodiff"]
             lo, hi = row[f"{name}_ci"]
             assert lo <= row[name] <= hi
-        # the printed row carries the JSON's numbers
+        # the printed row carries the JSON's numbers: each estimate and the half-width of its interval
         line = next(ln for ln in text.splitlines() if ln.startswith(label + ("*" if switching else " ")))
-        assert f"{row['rms_e_late']:+.3e}" in line and f"{row['risk']:+.3e}" in line
-        # "!" marks exactly the metrics whose two intervals do not overlap
-        assert line.count("!") == sum(row[f"{name}_agree"] is False for name in S.METRICS)
+        cells = line.split()[2:]
+        assert len(cells) == len(S.METRICS)
+        for name, cell in zip(S.METRICS, cells, strict=True):
+            lo, hi = row[f"{name}_ci"]
+            assert cell.rstrip("!") == f"{S._sci(row[name], 3, sign=True)}±{S._sci((hi - lo) / 2, 1)}"
+            # "!" marks exactly the metrics whose two intervals do not overlap
+            assert cell.endswith("!") == (row[f"{name}_agree"] is False)
+        assert float(cells[0].split("±")[0]) == pytest.approx(row["rms_e_late"], rel=5e-3)
     assert rows["c_1"]["rms_e_late"] < 0  # a larger c_1 tracks tighter
-    m = rep["metrics"]["rms_e_late"]
-    assert m["ci"][0] <= m["value"] <= m["ci"][1] and f"rms_e_late {m['value']:.4g}" in text
+    assert max(len(ln) for ln in text.splitlines()) <= 100
+    for name in S.METRICS:
+        m = rep["metrics"][name]
+        printed = next(ln for ln in text.splitlines() if ln.startswith(f"  {name} "))
+        assert m["ci"][0] <= m["value"] <= m["ci"][1]
+        assert float(printed.split()[1]) == pytest.approx(m["value"], rel=1e-3)
     png = (tmp_path / "sens.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
@@ -117,7 +161,7 @@ def test_bad_input_exits_2_before_any_simulation(tmp_path, capsys, monkeypatch, 
 
     monkeypatch.setattr(ct, "simulate", boom)
     monkeypatch.chdir(tmp_path)
-    assert S.main([*args, "--json", str(tmp_path / "x.json"), "--no-compile"]) == 2
+    assert sens_cli.main([*args, "--json", str(tmp_path / "x.json"), "--no-compile"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and fragment in err
 
@@ -125,16 +169,16 @@ def test_bad_input_exits_2_before_any_simulation(tmp_path, capsys, monkeypatch, 
 def test_wrong_channel_count_and_bad_preset(tmp_path, capsys):
     two = tmp_path / "two.json"
     two.write_text(json.dumps({"c": [3.0, 3.0], "a": 2.0, "gamma": 1.0, "sigma": 0.1, "zeta": 20.0}))
-    assert S.main([str(two), "--preset", "paper-example-1", "--json", str(tmp_path / "x.json")]) == 2
+    assert sens_cli.main([str(two), "--preset", "paper-example-1", "--json", str(tmp_path / "x.json")]) == 2
     assert "n = 3" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
-        S.main([str(PAPER), "--preset", "nope", "--json", str(tmp_path / "x.json")])
+        sens_cli.main([str(PAPER), "--preset", "nope", "--json", str(tmp_path / "x.json")])
     assert exc.value.code == 2
 
 
 def test_module_entry_point_exits_2_with_a_message(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "tuning.sensitivity", str(tmp_path / "none.json"), "--preset",
+    proc = subprocess.run([sys.executable, "-m", "tuning.cli.sensitivity", str(tmp_path / "none.json"), "--preset",
                            "paper-example-1", "--json", str(tmp_path / "x.json")], capture_output=True, text=True,
                           env=env, cwd=tmp_path, timeout=120, check=False)
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "none.json" in proc.stderr
@@ -170,7 +214,9 @@ def test_docs_show_the_shipped_reports():
         rep = json.loads((ROOT / "docs" / "figures" / f"sensitivity_{name}.json").read_text())
         assert rep["t_final"] == 30.0 and rep["paths"] == 256 and rep["command"] in " ".join(
             ln.strip().rstrip("\\").strip() for ln in page.splitlines())
-        assert S.format_table(rep).splitlines()[2] in page  # the c_1 row as printed
+        table = S.format_table(rep)
+        assert table.splitlines()[2] in page  # the c_1 row as printed
+        assert max(len(ln) for ln in table.splitlines()) <= 100
         c1 = rep["sensitivity"]["c_1"]
         # the issue's target on the shipped run: autodiff within 15 % of the central difference
         assert abs(c1["rms_e_late"] - c1["rms_e_late_fd"]) <= 0.15 * abs(c1["rms_e_late_fd"])
@@ -196,3 +242,145 @@ def test_the_designs_own_barrier_bounds_are_simulated_and_are_parameters(ex1):
         row = rows[f"kb_{i}"]
         assert row["rms_u_autodiff"] == pytest.approx(row["rms_u_fd"], rel=1e-3, abs=1e-9)
     assert abs(rows["kb_2"]["rms_u"]) > 1e-4  # kb_2 enters K_2 and moves the control
+
+
+def test_parameters_list_the_variant_fields_the_gains_carry():
+    g = ct.Gains(c=[3.0, 3.0], a=2.0, gamma=1.0, sigma=0.1, zeta=20.0, k_I=2.0, Gamma=[5.0, 6.0], ell=4.0)
+    params = S.parameters(g, 2)
+    assert [p.label for p in params][-5:] == ["k_I", "Gamma_1", "Gamma_2", "ell_1", "ell_2"]
+    assert [p.value for p in params][-5:] == [2.0, 5.0, 6.0, 4.0, 4.0]
+    base = S._log_base(g, 2)
+    pop = S._population(S._shifted(base, params, 0.1))
+    j = [p.label for p in params].index("Gamma_2")
+    assert pop.k_I.shape == (2 * len(params),) and pop.Gamma.shape == pop.ell.shape == (2 * len(params), 2)
+    assert pop.Gamma[2 * j].tolist() == pytest.approx([5.0, 6.0 * math.exp(0.1)])
+    assert pop.Gamma[2 * j + 1].tolist() == pytest.approx([5.0, 6.0 * math.exp(-0.1)])
+    assert [p.label for p in S.parameters(ct.Gains(c=3.0, a=2.0, gamma=1.0, sigma=0.1, zeta=20.0), 2)][-1] == "zeta"
+
+
+def _integral_action_case(tmp_path, controller=True):
+    """A TOML scenario (example 1, first-order filter: no sign() switching) and a gains file with k_I."""
+    cfg = tmp_path / "smooth.toml"
+    cfg.write_text('[scenario]\npreset = "paper-example-1"\nfilter = "first-order"\nfilter_tau = 0.05\n')
+    gains = {"c": [5.7, 5.7, 5.7], "a": 2.0, "gamma": 1.0, "sigma": 0.1, "zeta": 20.0, "k_I": 2.0}
+    if controller:
+        gains["controller"] = ct.IntegralAction().to_dict()
+    path = tmp_path / "gains.json"
+    path.write_text(json.dumps({"gains": gains}))
+    return cfg, path
+
+
+def test_integral_action_gains_run_in_their_structure_with_a_k_I_row(tmp_path, capsys):
+    cfg, gains = _integral_action_case(tmp_path)
+    out = tmp_path / "sens.json"
+    assert sens_cli.main([str(gains), "--config", str(cfg), "--paths", "4", "--groups", "2", "--horizon", "0.3",
+                   "--fd-step", "1e-4", "--no-compile", "--no-progress", "--json", str(out)]) == 0
+    assert "(integral-action)" in capsys.readouterr().err
+    rows = json.loads(out.read_text())["sensitivity"]
+    assert list(rows)[-4:] == ["kb_1", "kb_2", "kb_3", "k_I"] and rows["k_I"]["value"] == 2.0
+    k_i = rows["k_I"]
+    for name in S.METRICS:
+        scale = max(abs(r[f"{name}_fd"]) for r in rows.values())
+        assert k_i[f"{name}_autodiff"] == pytest.approx(k_i[f"{name}_fd"], rel=1e-3, abs=1e-6 * scale), name
+    assert abs(k_i["rms_e_late_fd"]) > 1e-3 * abs(rows["c_1"]["rms_e_late_fd"])  # the integral moves tracking
+
+
+def test_variant_fields_without_their_structure_exit_2(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(ct, "simulate", _no_simulation)
+    cfg, gains = _integral_action_case(tmp_path, controller=False)
+    assert sens_cli.main([str(gains), "--config", str(cfg), "--no-compile"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: the gains set k_I") and "paper's structure" in err and "gains.controller" in err
+
+
+def _no_simulation(*a, **k):
+    raise AssertionError("simulate ran on bad input")
+
+
+def _custom_plant(tmp_path, kb_offset="[-0.5, 2.0]"):
+    """examples/custom_plant.toml with kb_i's offsets replaced (default: kb_1(t) <= 0 throughout), and gains."""
+    text = (ROOT / "examples" / "custom_plant.toml").read_text()
+    text = text.replace('"custom_plant.py:', f'"{ROOT / "examples" / "custom_plant.py"}:')
+    assert "offset = [1.0, 2.0]" in text
+    cfg = tmp_path / "custom.toml"
+    cfg.write_text(text.replace("offset = [1.0, 2.0]", f"offset = {kb_offset}"))
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps({"c": [3.0, 3.0], "a": 2.0, "gamma": 1.0, "sigma": 0.1, "zeta": 20.0}))
+    return cfg, gains
+
+
+def test_allow_infeasible_runs_a_negative_barrier_offset_and_json_is_optional(tmp_path, capsys, monkeypatch):
+    cfg, gains = _custom_plant(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    before = sorted(tmp_path.iterdir())
+    rc = sens_cli.main([str(gains), "--config", str(cfg), "--paths", "2", "--groups", "2", "--horizon", "0.05",
+                 "--no-compile", "--no-progress", "--allow-infeasible"])
+    out, err = capsys.readouterr()
+    assert rc == 0 and "note: kb_1(t) reaches -0.5 <= 0" in err and "--allow-infeasible" in err
+    assert out.startswith("param ") and "kb_1" in out and "wrote" not in out  # the table, and no file
+    assert sorted(tmp_path.iterdir()) == before
+
+
+def test_negative_barrier_offset_without_the_flag_exits_2(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(ct, "simulate", _no_simulation)
+    cfg, gains = _custom_plant(tmp_path)
+    assert sens_cli.main([str(gains), "--config", str(cfg), "--no-compile"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: scenario 'custom-pendulum' is infeasible") and "kb_1(t) reaches -0.6 <= 0" in err
+    assert "--allow-infeasible" in err
+    # the design's own bounds likewise, on a feasible scenario
+    cfg, gains = _custom_plant(tmp_path, kb_offset="[1.0, 2.0]")
+    design = json.loads(gains.read_text()) | {"kb": {"offset": [1.0, -0.2], "amplitude": [0.1, 0.0],
+                                                     "omega": [1.0, 0.0]}}
+    gains.write_text(json.dumps(design))
+    assert sens_cli.main([str(gains), "--config", str(cfg), "--no-compile"]) == 2
+    err = capsys.readouterr().err
+    assert "the gains' kb_2(t) reaches -0.2 <= 0" in err and "--allow-infeasible" in err
+
+
+def _unwritable_folders(tmp_path) -> list[Path]:
+    """Folders in which no file can be made: /proc (even for root) and a read-only folder (not for root)."""
+    out = [Path("/proc")] if Path("/proc/self").is_dir() else []
+    if hasattr(os, "geteuid") and os.geteuid() != 0:
+        ro = tmp_path / "read-only"
+        ro.mkdir(mode=0o500)
+        out.append(ro)
+    if not out:
+        pytest.skip("no unwritable folder on this system")
+    return out
+
+
+@pytest.mark.parametrize("flag", ["--json", "--plot"])
+def test_unwritable_outputs_exit_2_before_any_simulation(tmp_path, capsys, monkeypatch, flag):
+    monkeypatch.setattr(ct, "simulate", _no_simulation)
+    good = tmp_path / "sens.json"
+    for folder in _unwritable_folders(tmp_path):
+        target = folder / ("sens.json" if flag == "--json" else "sens.png")
+        other = ["--plot", str(tmp_path / "sens.png")] if flag == "--json" else ["--json", str(good)]
+        argv = [str(PAPER), "--preset", "paper-example-1", flag, str(target), *other, "--no-compile"]
+        assert sens_cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {flag} {target}: cannot write in {folder}") and "writable folder" in err
+    assert sens_cli.main([str(PAPER), "--preset", "paper-example-1", flag, str(tmp_path), "--no-compile"]) == 2
+    assert f"{flag} {tmp_path}: an existing folder; give a file name" in capsys.readouterr().err
+    assert not good.exists() and not (tmp_path / "sens.png").exists()
+
+
+@pytest.mark.parametrize("threads", ["0", "-2"])
+def test_threads_below_1_exit_2(tmp_path, capsys, monkeypatch, threads):
+    monkeypatch.setattr(ct, "simulate", _no_simulation)
+    assert sens_cli.main([str(PAPER), "--preset", "paper-example-1", "--threads", threads, "--no-compile"]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --threads {threads}: give an integer >= 1")
+
+
+def test_help_is_literal_complete_and_lists_exit_codes():
+    import argparse
+
+    parser = sensitivity_parser()
+    text = parser.format_help()
+    assert "95 % intervals" in text and "%%" not in text
+    assert "SPEC" not in text and "NUMERICS" not in text
+    assert all(action.help for action in parser._actions), [a.dest for a in parser._actions if not a.help]
+    assert "0 done, 2 bad input" in text and "130 interrupted" in text
+    json_flag = next(a for a in parser._actions if "--json" in a.option_strings)
+    assert not json_flag.required and isinstance(json_flag, argparse._StoreAction)

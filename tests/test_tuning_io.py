@@ -113,6 +113,21 @@ def test_an_unreadable_checkpoint_is_a_checkpoint_error(tmp_path, content):
         load_checkpoint(p)
 
 
+def test_a_checkpoint_cut_in_half_names_the_file_and_the_fix(tmp_path):
+    # torch's file reader answers a cut-short archive of this size with OSError(EINVAL), "Invalid argument"
+    p = tmp_path / "checkpoint.pt"
+    save_checkpoint(p, {"theta": torch.arange(3000.0), "history": [{"cost": 1.0}] * 20})
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError) as exc:
+        load_checkpoint(p)
+    msg = str(exc.value)
+    assert msg.startswith(f"{p} is not a readable checkpoint (cut short or damaged, {len(data) // 2} bytes: "), msg
+    assert msg.endswith("; delete it to start afresh, or pick a new --out"), msg
+    with pytest.raises(CheckpointError, match=f"{tmp_path}: cannot read the checkpoint .*pick a new --out"):
+        load_checkpoint(tmp_path)
+
+
 def test_jsonable_and_csv(tmp_path):
     data = {"t": torch.tensor([1.0, 2.0]), "inf": math.inf, "dtype": torch.float32, "tup": (1, 2)}
     out = jsonable(data)

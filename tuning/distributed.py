@@ -114,16 +114,31 @@ def _env_int(name: str) -> int:
         raise LaunchError(f"{name} = {raw!r}; torchrun sets it to an int (launch with torchrun)") from None
 
 
+def _check_incomplete_launch() -> None:
+    """Refuse WORLD_SIZE > 1 without the rest of a launcher's environment (the process would run alone)."""
+    world = os.environ.get("WORLD_SIZE")
+    missing = [name for name in _LAUNCH_VARS if name not in os.environ]
+    if world is None or world.strip() == "1" or not missing:
+        return
+    ranks = world.strip() if world.strip().isdigit() else "N"
+    raise LaunchError(f"WORLD_SIZE = {world!r}, but {', '.join(missing)} {'is' if len(missing) == 1 else 'are'} not "
+                      "set, so this process would run alone; launch the command with torchrun, which sets them all "
+                      f"(torchrun --standalone --nproc_per_node={ranks} --no-python cfc-tune ..., docs/scaling.md), "
+                      "or unset WORLD_SIZE to run one process")
+
+
 def setup() -> bool:
     """Join the default process group if torchrun launched this process; True if distributed.
 
     Idempotent (a second call, or a group the caller initialised, is kept). Raises LaunchError
-    for an unusable environment or a rendezvous that failed.
+    for an unusable environment (WORLD_SIZE > 1 without RANK, MASTER_ADDR and MASTER_PORT among
+    them) or a rendezvous that failed.
     """
     import torch.distributed as dist
 
     if dist.is_available() and dist.is_initialized():
         return True
+    _check_incomplete_launch()
     if not launched():
         return False
     if not dist.is_available():

@@ -185,16 +185,20 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """The inverse of save_checkpoint; weights_only (no arbitrary code from the file).
 
-    Raises CheckpointError naming the file when it cannot be read or is not a checkpoint.
+    Raises CheckpointError naming the file and a fix when it cannot be read or is not a
+    checkpoint (e.g. cut short by a copy or a full disk).
     """
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        data = Path(path).read_bytes()  # the file first: torch reports a cut-short file as an OSError
     except OSError as exc:
-        raise CheckpointError(f"{path}: cannot read the checkpoint ({exc.strerror or exc})") from exc
-    except Exception as exc:  # truncated or foreign file: torch raises RuntimeError, UnpicklingError, ...
+        raise CheckpointError(f"{path}: cannot read the checkpoint ({exc.strerror or exc}); make it readable, or "
+                              "delete it to start afresh, or pick a new --out") from exc
+    try:
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated or foreign file: torch raises RuntimeError, UnpicklingError, OSError ...
         first = str(exc).split(". ")[0].splitlines()[0][:100] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path} is not a readable checkpoint ({first}); delete it to start afresh, "
-                              "or pick a new --out") from exc
+        raise CheckpointError(f"{path} is not a readable checkpoint (cut short or damaged, {len(data)} bytes: "
+                              f"{first}); delete it to start afresh, or pick a new --out") from exc
     if not isinstance(state, dict):
         raise CheckpointError(f"{path} holds a {type(state).__name__}, not a checkpoint; delete it or pick a new --out")
     return state

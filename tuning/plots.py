@@ -304,8 +304,10 @@ def plot_sensitivity(report: Mapping[str, Any], path: str | os.PathLike) -> None
     plt = _pyplot()
     rows = report["sensitivity"]
     labels = list(rows)
-    metrics = [k for k in ("rms_e_late", "rms_u", "risk") if all(k in r for r in rows.values())]
-    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 0.32 * len(labels) + 1.6), sharey=True,
+    # those of tuning.sensitivity.METRICS that the report has (a report of fewer metrics plots those)
+    metrics = [k for k in ("rms_e_late", "mean_e_late", "sd_e_late", "rms_u", "risk")
+               if all(k in r for r in rows.values())]
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 0.32 * len(labels) + 1.6), sharey=True,
                              squeeze=False)
     for ax, name in zip(axes[0], metrics, strict=True):
         est, err = [], [[], []]

@@ -1,7 +1,8 @@
 """One tuning job end to end: tune -> (baseline) -> held-out verification -> files.
 
-The CLI builds a `TuneJob` and calls `run_job`; library users can do the same. Files written
-to the output folder (all atomically):
+`tuning.job.tune_job` builds a `TuneJob` from the options of a request (as cfc-tune does), and
+`run_job` runs it; a script can also build the `TuneJob` itself. Files written to the output
+folder (all atomically):
 
     checkpoint.pt   the resumable state (JobState: phase, start choice, tuner state, baseline result)
     gains.json      scenario, gains (c, a, gamma, sigma, zeta, zeta_m), verification, comparison,
@@ -126,7 +127,8 @@ class TuneJob:
             "scenario": scenario_content(self.scenario),
             "settings": self.settings.to_dict(),
             "weights": self.weights.to_dict(),
-            "verification": dataclasses.asdict(self.verification),
+            # threads change how fast, not what (the step has no reduction over paths)
+            "verification": {k: v for k, v in dataclasses.asdict(self.verification).items() if k != "threads"},
             "tune": list(self.space.tune),
             "c_min": self.space.c_min,
             "box": {k: list(v) for k, v in self.space.box.items()},

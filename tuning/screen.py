@@ -87,22 +87,29 @@ def _merge(r32: cfc_torch.Result, r64: cfc_torch.Result, idx: torch.Tensor) -> c
     return dataclasses.replace(r32, **kw)
 
 
-def simulate_screened(scenario: Scenario, gains: Gains, *, paths: int, seed: int, t_final: float, dt: float,
-                      margin: float = SCREEN_MARGIN, brownian_bridge: bool = False,
-                      compile: bool = False) -> tuple[cfc_torch.Result, int]:
-    """(the result with float64 fates, the number of paths re-run in float64) for one seeded batch.
+def simulate_screened(scenario: Scenario, gains: Gains, *, paths: int, seed: int | None, t_final: float, dt: float,
+                      margin: float = SCREEN_MARGIN, brownian_bridge: bool = False, compile: bool = False,
+                      noise: torch.Tensor | None = None) -> tuple[cfc_torch.Result, int]:
+    """(the result with float64 fates, the number of paths re-run in float64) for one batch.
 
     Runs `cfc_torch.simulate` with record_every=None in float32, then the flagged paths in
-    float64 on their own noise; see the module docstring.
+    float64 on their own noise; see the module docstring. The noise is the seeded ε of `seed`,
+    or ``noise`` (float64, (steps, paths, r)) when given (seed None).
     """
     if not (0.0 < margin < 1.0):
         raise ValueError(f"screening margin = {margin!r}; give δ in (0, 1) (default {SCREEN_MARGIN})")
     kw = dict(t_final=t_final, dt=dt, record_every=None, brownian_bridge=brownian_bridge, compile=compile)
-    r32 = cfc_torch.simulate(scenario, gains, n_paths=paths, seed=seed, dtype=torch.float32, **kw)
+    if noise is None:
+        r32 = cfc_torch.simulate(scenario, gains, n_paths=paths, seed=seed, dtype=torch.float32, **kw)
+    else:
+        r32 = cfc_torch.simulate(scenario, gains, noise=noise.to(torch.float32), **kw)
     idx = flagged_paths(r32, margin)
     if idx.numel() == 0:
         return _merge(r32, r32, idx), 0
     width = max(16, 1 << math.ceil(math.log2(idx.numel())))
-    eps = _noise_columns(paths, scenario.plant.r, seed, r32.steps, idx, width)
+    if noise is None:
+        eps = _noise_columns(paths, scenario.plant.r, seed, r32.steps, idx, width)
+    else:
+        eps = noise[:, torch.cat([idx, idx[-1:].expand(width - idx.numel())])].to(torch.float64)
     r64 = cfc_torch.simulate(scenario, gains, noise=eps, **kw)
     return _merge(r32, r64, idx), int(idx.numel())

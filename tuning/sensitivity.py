@@ -1,26 +1,31 @@
 """Sensitivities of the closed loop to every design parameter, with confidence intervals.
 
-For each gain p (c_i, a_i, γ_i, σ_i, ζ, and ζ_m when the gains fix it) and each metric
+For each design parameter p (c_i, a_i, γ_i, σ_i, ζ, ζ_m when the gains fix it, the barrier
+bounds' scales kb_i, and a controller variant's k_I, Γ_i, ℓ_i when the gains carry them) and
+each metric, over the paths that did not fail (as `cfc_torch.Result.metrics`) but for risk,
 
-    rms_e_late = sqrt(mean_m ∫_{T/2}^T e_m² dt / (T/2))        (SPEC §6, over paths that did not fail)
-    rms_u      = sqrt(mean_m ∫_0^T u_m² dt / T)
-    risk       = mean_m τ softplus((W_m - 1)/τ),   W_m = max_i max(peak |x_i|/kc_i, peak |ξ_i|/kb_i)
+    rms_e_late  = sqrt(mean_m ∫_{T/2}^T e_m² dt / (T/2))
+    mean_e_late = mean_m ∫_{T/2}^T e_m dt / (T/2)                     (the bias of the tracking error)
+    sd_e_late   = sqrt(rms_e_late² − mean_e_late²)                    (its spread about the bias)
+    rms_u       = sqrt(mean_m ∫_0^T u_m² dt / T)
+    risk        = mean_m τ softplus((W_m - 1)/τ),   W_m = max_i max(peak |x_i|/kc_i, peak |ξ_i|/kb_i)
 
 the report gives d metric / d log p, i.e. the change of the metric per relative change of p
 (a 1 % larger p moves the metric by about 0.01 times the value). `risk` is a soft hinge on
 the worst constraint ratio of a path: about the mean excess W - 1 over the bound where paths
 violate, and τ·exp((W - 1)/τ) (small but smooth, with a non-zero gradient) where they keep
-clear of it; W >= 1 is a violation (SPEC §6), τ = 0.1 by default.
+clear of it; W >= 1 is a violation, τ = 0.1 by default.
 
 Two estimates, both on common random numbers (every evaluation of a group sees the same noise):
 - pathwise gradients: autodiff through `cfc_torch.simulate` (with compile=True the fused
-  adjoint), one candidate per metric in one population;
+  adjoint) of the four pooled sums the metrics are made of (∫e², ∫e, ∫u², the hinge), one
+  candidate per sum in one population; the metrics' gradients follow by the chain rule;
 - central differences (m(p e^h) - m(p e^-h)) / 2h in log p, all 2k shifted candidates in one
   population on the same noise.
-Autodiff ignores how the filter's sign() switching instants move (NUMERICS.md), so it is biased
-for ζ and ζ_m: for those two the central difference is the reported estimate (``estimate_from``
-says which one each row uses); for the others autodiff is, and the central difference is the
-cross-check.
+Autodiff treats the command filter's sign() switches as constants and misses how the switching
+instants move, so it is biased for ζ and ζ_m: for those two the central difference is the
+reported estimate (``estimate_from`` says which one each row uses); for the others autodiff
+is, and the central difference is the cross-check.
 
 Confidence intervals: the paths run in G groups, group g on its own held-out noise seed
 `seed_for(seed, "verify", g)` (never the tuner's noise: on the noise gains were tuned on, their
@@ -34,16 +39,13 @@ quantile on G - 1 degrees of freedom.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import math
-import shlex
-import sys
+import textwrap
 import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -52,26 +54,28 @@ import cfc_torch
 from cfc_torch import Gains, Scenario, ScenarioWarning
 
 from .params import barrier_base
-from .seeds import SeedError, seed_for
+from .seeds import seed_for
 
 __all__ = [
     "METRICS",
     "SensitivityError",
     "SensitivitySettings",
     "barrier_base",
+    "check_inputs",
     "format_table",
     "jackknife",
-    "main",
     "parameters",
     "sensitivity",
     "student_t_quantile",
 ]
 
-METRICS = ("rms_e_late", "rms_u", "risk")
-#: Gains whose autodiff gradient is biased (sign() switching, NUMERICS.md): the central
+METRICS = ("rms_e_late", "mean_e_late", "sd_e_late", "rms_u", "risk")
+#: Gains whose autodiff gradient is biased (the filter's sign() switching): the central
 #: difference is their estimate.
 SWITCHING = ("zeta", "zeta_m")
-_CHANNEL = ("c", "a", "gamma", "sigma")
+#: Design parameters in the tuner's order (tuning.params.GAIN_NAMES); those present are listed.
+_FIELDS = ("c", "a", "gamma", "sigma", "zeta", "zeta_m", "kb", "k_I", "Gamma", "ell")
+_PER_CHANNEL = ("c", "a", "gamma", "sigma", "kb", "Gamma", "ell")
 
 
 class SensitivityError(ValueError):
@@ -201,37 +205,43 @@ class Parameter:
     value: float
 
 
+def _gain_values(gains: Gains, n: int, kb: cfc_torch.BarrierBounds | None) -> dict[str, torch.Tensor]:
+    """The design parameters' values, float64, in the tuner's order: (n,) per channel, () for a
+    scalar; kb (its offset) only when the bounds are given, ζ_m and a variant's fields only when set."""
+    out = {}
+    for name in _FIELDS:
+        value = (None if kb is None else kb.offset) if name == "kb" else getattr(gains, name)
+        if value is None:
+            continue
+        v = value.detach().to(torch.float64)
+        out[name] = v.reshape(-1).expand(n).clone() if name in _PER_CHANNEL else v.reshape(())
+    return out
+
+
 def parameters(gains: Gains, n: int, kb: cfc_torch.BarrierBounds | None = None) -> list[Parameter]:
-    """c_1..c_n, a_*, gamma_*, sigma_*, zeta, zeta_m when the gains fix it (not tied to ζ), and
+    """c_1..c_n, a_*, gamma_*, sigma_*, zeta, zeta_m when the gains fix it (not tied to ζ),
     kb_1..kb_n (a scale on kb_i(t)'s offset and amplitude together, as the tuner's; value: the
-    offset) when the design's bounds are given."""
+    offset) when the design's bounds are given, and the controller variant's parameters the gains
+    carry: k_I, Gamma_1..Gamma_n, ell_1..ell_n."""
     out = []
-    for name in _CHANNEL:
-        vals = getattr(gains, name).detach().to(torch.float64).reshape(-1).expand(n).tolist()
-        out += [Parameter(f"{name}_{i + 1}", name, i, float(v)) for i, v in enumerate(vals)]
-    out.append(Parameter("zeta", "zeta", None, float(gains.zeta)))
-    if gains.zeta_m is not None:
-        out.append(Parameter("zeta_m", "zeta_m", None, float(gains.zeta_m)))
-    if kb is not None:
-        out += [Parameter(f"kb_{i + 1}", "kb", i, float(v)) for i, v in enumerate(kb.offset.tolist())]
+    for name, v in _gain_values(gains, n, kb).items():
+        if v.dim() == 0:
+            out.append(Parameter(name, name, None, float(v)))
+        else:
+            out += [Parameter(f"{name}_{i + 1}", name, i, x) for i, x in enumerate(v.tolist())]
     return out
 
 
 def _log_base(gains: Gains, n: int, kb: cfc_torch.BarrierBounds | None = None) -> dict[str, torch.Tensor]:
-    """log of every gain field, float64: (n,) for channel gains, () for ζ (and ζ_m if fixed), and
-    (n,) zeros for the log-scales of kb when the bounds are given."""
-    out = {name: getattr(gains, name).detach().to(torch.float64).reshape(-1).expand(n).log() for name in _CHANNEL}
-    out["zeta"] = gains.zeta.detach().to(torch.float64).reshape(()).log()
-    if gains.zeta_m is not None:
-        out["zeta_m"] = gains.zeta_m.detach().to(torch.float64).reshape(()).log()
-    if kb is not None:
-        out["kb"] = torch.zeros(n, dtype=torch.float64)
-    return out
+    """log of every parameter's gain field, float64: (n,) per channel, () for scalars (ζ, ζ_m if
+    fixed, k_I), and (n,) zeros for the log-scales of kb when the bounds are given."""
+    return {name: torch.zeros(n, dtype=torch.float64) if name == "kb" else v.log()
+            for name, v in _gain_values(gains, n, kb).items()}
 
 
 def _population(logs: dict[str, torch.Tensor], kb: cfc_torch.BarrierBounds | None = None) -> Gains:
-    """Gains from log-gains shaped (P, n) / (P,); ζ_m tied to ζ (SPEC §3.5) when absent; with
-    bounds, kb_i(t) scaled by exp(logs["kb"]) (P, n), differentiably."""
+    """Gains from log-gains shaped (P, n) / (P,); ζ_m tied to ζ when absent; with bounds, kb_i(t)
+    scaled by exp(logs["kb"]) (P, n), differentiably."""
     gains = Gains(**{k: v.exp() for k, v in logs.items() if k != "kb"})
     if kb is None:
         return gains
@@ -251,28 +261,60 @@ def _shifted(base: dict[str, torch.Tensor], params: Sequence[Parameter], h: floa
     return logs
 
 
-# ---------------------------------------------------------------------------- one group
-def _sums(res: cfc_torch.Result, tau: float) -> torch.Tensor:
-    """Per candidate: [Σ ∫e² late, Σ ∫u², tracked paths, Σ τ softplus((W-1)/τ), paths], (P, 5).
+def check_inputs(scenario: Scenario, gains: Gains) -> None:
+    """Refuse gains that `sensitivity` cannot run on the scenario (SensitivityError, before any run):
+    a population, the wrong channel count, or parameters of another controller structure."""
+    if gains.population is not None:
+        raise SensitivityError("gains have a population dimension; give one candidate (Gains.select(i))")
+    gains.broadcast(scenario.n, dtype=torch.float64, device="cpu")  # channel count (GainsError)
+    variant = scenario.options.variant
+    needed = [] if variant is None else [p.name for p in variant.parameters]
+    structure = "the paper's structure" if variant is None else f"the {variant.name} variant"
+    extra = [name for name in gains.variant_fields() if name not in needed]
+    if extra:
+        raise SensitivityError(f"the gains set {extra[0]}, but the scenario's controller is {structure}, which has no "
+                               f"such parameter; select the variant they belong to ([scenario.options] variant, or a "
+                               f"gains file that records gains.controller), or drop {extra[0]}")
+    missing = [p for p in (variant.parameters if variant is not None else ()) if getattr(gains, p.name) is None]
+    if missing:
+        p = missing[0]
+        raise SensitivityError(f"{p.name} = None, but the scenario's controller is {structure}, which needs it; give "
+                               f"the gains a {p.name} (e.g. {p.start:g}, the tuner's start)")
 
-    Sums over the paths that did not fail for the two integrals (as Result.metrics), over all
-    paths for the risk. Differentiable in the gains (the counts are not).
+
+# ---------------------------------------------------------------------------- one group
+#: The pooled sums of a group, per candidate: Σ ∫e² late, Σ ∫u², tracked paths, Σ τ softplus((W-1)/τ),
+#: paths, Σ ∫e late. The metrics are functions of these (`_metrics_of`).
+SUMS = ("e2_late", "u2", "tracked", "hinge", "paths", "e_late")
+#: The sums that depend on the gains (the counts do not): autodiff differentiates these.
+_DIFF = (0, 1, 3, 5)
+
+
+def _sums(res: cfc_torch.Result, tau: float) -> torch.Tensor:
+    """Per candidate: the SUMS, shape (P, 6).
+
+    Sums over the paths that did not fail for the integrals (as Result.metrics), over all paths
+    for the hinge. Differentiable in the gains (the counts are not).
     """
     ok = ~res.failed  # (P, M)
     zero = torch.zeros_like(res.int_e2_late)
-    s_late = torch.where(ok, res.int_e2_late, zero).sum(-1)
-    s_u = torch.where(ok, res.int_u2, zero).sum(-1)
+
+    def tracked(v: torch.Tensor) -> torch.Tensor:
+        return torch.where(ok, v, zero).sum(-1)
+
     W = torch.maximum(res.peak_x.max(-1).values, res.peak_xi.max(-1).values)
-    risk = torch.nn.functional.softplus(W - 1.0, beta=1.0 / tau).sum(-1)
-    n_ok = ok.sum(-1).to(s_late.dtype)
-    n = torch.full_like(s_late, float(ok.shape[-1]))
-    return torch.stack([s_late, s_u, n_ok, risk, n], dim=-1)
+    hinge = torch.nn.functional.softplus(W - 1.0, beta=1.0 / tau).sum(-1)
+    n_ok = ok.sum(-1).to(zero.dtype)
+    n = torch.full_like(n_ok, float(ok.shape[-1]))
+    return torch.stack([tracked(res.int_e2_late), tracked(res.int_u2), n_ok, hinge, n, tracked(res.int_e_late)], -1)
 
 
 def _metrics_of(s: torch.Tensor, T: float, Tl: float) -> torch.Tensor:
-    """[rms_e_late, rms_u, risk] from pooled sums (..., 5) (NaN where no path was tracked)."""
-    return torch.stack([(s[..., 0] / (s[..., 2] * Tl)).sqrt(), (s[..., 1] / (s[..., 2] * T)).sqrt(),
-                        s[..., 3] / s[..., 4]], dim=-1)
+    """The METRICS from pooled sums (..., 6) (NaN where no path was tracked)."""
+    e2, u2, n_ok, hinge, n, e = s.unbind(-1)
+    ms_late, mean_late = e2 / (n_ok * Tl), e / (n_ok * Tl)
+    sd_late = (ms_late - mean_late**2).clamp_min(0.0).sqrt()
+    return torch.stack([ms_late.sqrt(), mean_late, sd_late, (u2 / (n_ok * T)).sqrt(), hinge / n], dim=-1)
 
 
 def _simulate(scenario: Scenario, gains: Gains, m: int, seed: int, s: SensitivitySettings) -> cfc_torch.Result:
@@ -283,19 +325,20 @@ def _simulate(scenario: Scenario, gains: Gains, m: int, seed: int, s: Sensitivit
 
 
 def _autodiff_group(scenario: Scenario, base: dict[str, torch.Tensor], params: Sequence[Parameter], m: int,
-                    seed: int, s: SensitivitySettings, kb: cfc_torch.BarrierBounds | None = None) -> tuple[torch.Tensor, torch.Tensor, cfc_torch.Result]:
-    """Sums (5,) at the gains and d(sums)/d log p (k, 3) for the three metric sums, on one group.
+                    seed: int, s: SensitivitySettings,
+                    kb: cfc_torch.BarrierBounds | None = None) -> tuple[torch.Tensor, torch.Tensor, cfc_torch.Result]:
+    """Sums (6,) at the gains and d(sums)/d log p (k, 4) for the four sums in _DIFF, on one group.
 
-    Three identical candidates in one population, candidate q carrying metric q's sum in the
-    loss: one backward gives the three gradients.
+    Four identical candidates in one population, candidate q carrying sum _DIFF[q] in the loss:
+    one backward gives the four gradients.
     """
-    leaves = {k: v.expand(3, *v.shape).clone().requires_grad_(True) for k, v in base.items()}
+    leaves = {k: v.expand(len(_DIFF), *v.shape).clone().requires_grad_(True) for k, v in base.items()}
     res = _simulate(scenario, _population(leaves, kb), m, seed, s)
-    sums = _sums(res, s.risk_tau)  # (3, 5)
-    loss = sums[0, 0] + sums[1, 1] + sums[2, 3]
+    sums = _sums(res, s.risk_tau)  # (4, 6)
+    loss = sum(sums[q, i] for q, i in enumerate(_DIFF))
     grads = torch.autograd.grad(loss, list(leaves.values()), allow_unused=True)
     by = dict(zip(leaves, grads, strict=True))
-    d = torch.zeros(len(params), 3, dtype=torch.float64)
+    d = torch.zeros(len(params), len(_DIFF), dtype=torch.float64)
     for j, p in enumerate(params):
         g = by[p.field]
         if g is not None:
@@ -305,7 +348,7 @@ def _autodiff_group(scenario: Scenario, base: dict[str, torch.Tensor], params: S
 
 def _fd_group(scenario: Scenario, base: dict[str, torch.Tensor], params: Sequence[Parameter], m: int, seed: int,
               s: SensitivitySettings, kb: cfc_torch.BarrierBounds | None = None) -> torch.Tensor:
-    """Sums (2k, 5) of the 2k shifted candidates on the group's noise (no gradient)."""
+    """Sums (2k, 6) of the 2k shifted candidates on the group's noise (no gradient)."""
     with torch.no_grad():
         res = _simulate(scenario, _population(_shifted(base, params, s.fd_step), kb), m, seed, s)
         return _sums(res, s.risk_tau)
@@ -313,23 +356,23 @@ def _fd_group(scenario: Scenario, base: dict[str, torch.Tensor], params: Sequenc
 
 # ---------------------------------------------------------------------------- the report
 def _gradient_estimator(k: int, T: float, Tl: float) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Pooled [sums (5), d sums (k*3)] -> d metric / d log p (k*3): chain rule through sqrt and means."""
+    """Pooled [sums (6), d sums (k*4)] -> d metric / d log p (k*5): the chain rule through the
+    metrics as functions of the pooled sums (their Jacobian, by autodiff of `_metrics_of`)."""
+    ns = len(SUMS)
 
     def est(v: torch.Tensor) -> torch.Tensor:
-        s, d = v[:5], v[5:].reshape(k, 3)
-        m = _metrics_of(s, T, Tl)
-        out = torch.stack([d[:, 0] / (s[2] * Tl) / (2 * m[0]), d[:, 1] / (s[2] * T) / (2 * m[1]), d[:, 2] / s[4]],
-                          dim=-1)
-        return out.reshape(-1)
+        s, d = v[:ns], v[ns:].reshape(k, len(_DIFF))
+        J = torch.func.jacrev(lambda x: _metrics_of(x, T, Tl))(s)  # (5, 6)
+        return (d @ J[:, list(_DIFF)].T).reshape(-1)
 
     return est
 
 
 def _fd_estimator(k: int, h: float, T: float, Tl: float) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Pooled sums of the 2k shifted candidates (2k*5) -> central differences (k*3)."""
+    """Pooled sums of the 2k shifted candidates (2k*6) -> central differences (k*5)."""
 
     def est(v: torch.Tensor) -> torch.Tensor:
-        m = _metrics_of(v.reshape(k, 2, 5), T, Tl)  # (k, 2, 3)
+        m = _metrics_of(v.reshape(k, 2, len(SUMS)), T, Tl)  # (k, 2, 5)
         return ((m[:, 0] - m[:, 1]) / (2 * h)).reshape(-1)
 
     return est
@@ -340,61 +383,63 @@ def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings 
     """d metric / d log p for every design parameter, by autodiff and central differences.
 
     Args:
-        scenario: the closed loop (its horizon and step unless the settings give them).
+        scenario: the closed loop (its horizon and step unless the settings give them), in the
+            controller structure the gains belong to.
         gains: one candidate (no population dimension).
         settings: see SensitivitySettings.
         progress: called as progress(calls_done, calls_total) after each simulate call (2 per group).
 
     Returns:
-        A JSON-ready dict: ``sensitivity`` maps each label (c_1, ..., zeta[, zeta_m]) to
-        {"value": gain, "estimate_from": "autodiff" | "central difference", and per metric M in
-        METRICS: M (the estimate), M_ci [lo, hi], M_autodiff, M_autodiff_ci, M_fd, M_fd_ci, and
-        M_agree (whether the two intervals overlap)};
-        ``metrics`` the three metrics at the gains with intervals; and the settings used.
+        A JSON-ready dict: ``sensitivity`` maps each label (c_1, ..., zeta[, zeta_m], kb_1, ...,
+        k_I, ...) to {"value": gain, "estimate_from": "autodiff" | "central difference", and per
+        metric M in METRICS: M (the estimate), M_ci [lo, hi], M_autodiff, M_autodiff_ci, M_fd,
+        M_fd_ci, and M_agree (whether the two intervals overlap)};
+        ``metrics`` the METRICS at the gains with intervals; and the settings used.
     """
     s = settings
-    if gains.population is not None:
-        raise SensitivityError("gains have a population dimension; give one candidate (Gains.select(i))")
-    gains.broadcast(scenario.n, dtype=torch.float64, device="cpu")  # channel count (GainsError) before any run
+    check_inputs(scenario, gains)
     kb = barrier_base(scenario, gains)
     params = parameters(gains, scenario.n, kb)
     seeds = [seed_for(s.seed, "verify", g) for g in range(s.n_groups)]
     t0 = time.perf_counter()
     grad_groups, fd_groups, res = _run_groups(scenario, gains, params, kb, seeds, s, progress)
     T, Tl = res.steps * res.dt, res.late_duration
-    k = len(params)
-    ad = [t.reshape(k, 3) for t in jackknife(grad_groups, _gradient_estimator(k, T, Tl), s.confidence)]
-    fd = [t.reshape(k, 3) for t in jackknife(fd_groups, _fd_estimator(k, s.fd_step, T, Tl), s.confidence)]
-    mets = jackknife(grad_groups[:, :5], lambda v: _metrics_of(v, T, Tl), s.confidence)
+    k, q = len(params), len(METRICS)
+    ad = [t.reshape(k, q) for t in jackknife(grad_groups, _gradient_estimator(k, T, Tl), s.confidence)]
+    fd = [t.reshape(k, q) for t in jackknife(fd_groups, _fd_estimator(k, s.fd_step, T, Tl), s.confidence)]
+    mets = jackknife(grad_groups[:, :len(SUMS)], lambda v: _metrics_of(v, T, Tl), s.confidence)
+    n_ok, n = (float(grad_groups[:, SUMS.index(name)].sum()) for name in ("tracked", "paths"))
     return {
         "scenario": scenario.name, "gains": gains.to_dict(), "paths": s.paths, "groups": len(seeds),
         "group_sizes": s.group_sizes(), "seeds": seeds, "t_final": T, "dt": res.dt, "fd_step": s.fd_step,
-        "risk_tau": s.risk_tau, "confidence": s.confidence,
-        "failed_paths": int(grad_groups[:, 4].sum() - grad_groups[:, 2].sum()),
+        "risk_tau": s.risk_tau, "confidence": s.confidence, "failed_paths": int(n - n_ok),
         "engine": str(res.engine), "wall_s": time.perf_counter() - t0, "definitions": DEFINITIONS,
-        "metrics": {name: {"value": _num(mets[0][q]), "ci": [_num(mets[1][q]), _num(mets[2][q])]}
-                    for q, name in enumerate(METRICS)},
+        "metrics": {name: {"value": _num(mets[0][j]), "ci": [_num(mets[1][j]), _num(mets[2][j])]}
+                    for j, name in enumerate(METRICS)},
         "sensitivity": _table(params, ad, fd, mets[0], s.fd_step),
     }
 
 
 DEFINITIONS = {
     "rms_e_late": "sqrt(mean over paths that did not fail of the integral of e^2 over [T/2, T], / (T/2))",
+    "mean_e_late": "mean over paths that did not fail of the integral of e over [T/2, T], / (T/2): the bias of e",
+    "sd_e_late": "sqrt(rms_e_late^2 - mean_e_late^2): the spread of e about its bias over [T/2, T] and the paths",
     "rms_u": "sqrt(mean over paths that did not fail of the integral of u^2 over [0, T], / T)",
     "risk": "mean over paths of tau*softplus((W - 1)/tau), W = max_i max(peak |x_i|/kc_i, peak |xi_i|/kb_i)",
     "sensitivity": "d metric / d log(parameter); zeta and zeta_m by central difference (autodiff ignores "
                    "the filter's sign() switching), the others by autodiff; intervals: leave-one-group-out "
                    "jackknife, Student t on groups - 1 degrees of freedom",
     "agree": "the 95 % intervals of the autodiff and central-difference estimates overlap (null where "
-             "both lie below the central difference's resolution, 1e-12 |metric| / fd_step)",
+             "both lie below the central difference's resolution, 1e-12 |scale| / fd_step, the scale being "
+             "the metric, or rms_e_late for mean_e_late and sd_e_late)",
 }
 
 
 def _run_groups(scenario: Scenario, gains: Gains, params: Sequence[Parameter], kb: cfc_torch.BarrierBounds | None,
                 seeds: list[int], s: SensitivitySettings, progress: Callable[[int, int], None] | None):
-    """Per group: [sums (5), d sums (k*3)] by autodiff and the 2k shifted candidates' sums.
+    """Per group: [sums (6), d sums (k*4)] by autodiff and the 2k shifted candidates' sums.
 
-    Returns (G, 5 + 3k) and (G, 10k) tensors and the last Result (for the horizon and engine).
+    Returns (G, 6 + 4k) and (G, 12k) tensors and the last Result (for the horizon and engine).
     """
     base = _log_base(gains, scenario.n, kb)
     grad_rows, fd_rows = [], []
@@ -419,7 +464,7 @@ def _num(x: torch.Tensor) -> float | None:
 
 def _table(params: Sequence[Parameter], ad: list[torch.Tensor], fd: list[torch.Tensor], metrics: torch.Tensor,
            h: float) -> dict[str, dict[str, Any]]:
-    """{label: row} from the (estimate, lo, hi) triples of both estimators, each (k, 3)."""
+    """{label: row} from the (estimate, lo, hi) triples of both estimators, each (k, len(METRICS))."""
     table: dict[str, dict[str, Any]] = {}
     for j, p in enumerate(params):
         use_fd = p.field in SWITCHING
@@ -430,14 +475,17 @@ def _table(params: Sequence[Parameter], ad: list[torch.Tensor], fd: list[torch.T
             row[name], row[f"{name}_ci"] = f if use_fd else a
             row[f"{name}_autodiff"], row[f"{name}_autodiff_ci"] = a
             row[f"{name}_fd"], row[f"{name}_fd_ci"] = f
-            row[f"{name}_agree"] = _agree(a, f, _resolution(metrics[q], h))
+            row[f"{name}_agree"] = _agree(a, f, _resolution(metrics[METRICS.index(_SCALE.get(name, name))], h))
         table[p.label] = row
     return table
 
 
 #: Relative round-off of a metric in float64 after a 30,000-step rollout, generously: a central
-#: difference below RESOLUTION·|metric|/h cannot be told from zero.
+#: difference below RESOLUTION·|scale|/h cannot be told from zero.
 RESOLUTION = 1e-12
+#: The scale of a metric's round-off where it is not the metric itself: the bias and the spread of
+#: e are differences of sums of the size of rms_e_late (and may be far smaller than it).
+_SCALE = {"mean_e_late": "rms_e_late", "sd_e_late": "rms_e_late"}
 
 
 def _resolution(metric: torch.Tensor, h: float) -> float:
@@ -456,112 +504,76 @@ def _agree(ad: tuple, fd: tuple, resolution: float) -> bool | None:
     return a_ci[0] <= f_ci[1] and f_ci[0] <= a_ci[1]
 
 
+#: Width of the printed table and of its notes.
+WIDTH = 100
+
+
+def _sci(x: float | None, digits: int, sign: bool = False) -> str:
+    """x in scientific notation with `digits` significant digits and a short exponent: -1.01e-1."""
+    if x is None or not math.isfinite(x):
+        return "nan"
+    if x == 0:
+        return "+0" if sign else "0"
+    mantissa, exponent = f"{x:{'+' if sign else ''}.{digits - 1}e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def _value(v: float | None) -> str:
+    if v is None:
+        return "nan"
+    text = f"{v:.4g}"
+    if "e" not in text:
+        return text
+    mantissa, exponent = text.split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def _cell(row: dict[str, Any], name: str) -> str:
+    """'estimate±half-width' of the 95 % interval, then '!' where the two estimates disagree (else ' ')."""
+    lo, hi = row[f"{name}_ci"]
+    half = None if lo is None or hi is None else (hi - lo) / 2
+    mark = "!" if row[f"{name}_agree"] is False else " "
+    return f"{_sci(row[name], 3, sign=True)}±{_sci(half, 1)}{mark}"
+
+
 def format_table(report: dict[str, Any]) -> str:
-    """The report as a fixed-width table: estimate [interval] and the other estimate, per metric."""
-    def f(x: float | None) -> str:
-        return "nan" if x is None else f"{x:+.3e}"
-
-    head = f"{'parameter':<10} {'value':>9}"
-    for name in METRICS:
-        head += f" | {'d ' + name + ' / d log p':<27} {'[95% interval]':<23} {'other':>11}"
-    lines = [head, "-" * len(head)]
-    for label, row in report["sensitivity"].items():
-        mark = "*" if row["estimate_from"] == "central difference" else " "
-        line = f"{label + mark:<10} {row['value']:>9.4g}"
-        for name in METRICS:
-            other = row[f"{name}_autodiff"] if mark == "*" else row[f"{name}_fd"]
-            lo, hi = row[f"{name}_ci"]
-            flag = "!" if row[f"{name}_agree"] is False else " "
-            line += f" | {f(row[name]):<27} [{f(lo)}, {f(hi)}] {f(other):>10}{flag}"
-        lines.append(line)
-    mets = ", ".join(f"{k} {v['value']:.4g} [{v['ci'][0]:.4g}, {v['ci'][1]:.4g}]" if v["value"] is not None
-                     else f"{k} nan" for k, v in report["metrics"].items())
-    lines += [
-        "",
-        ("estimate: autodiff (pathwise gradient); 'other' is the central difference on the same noise, "
-        "except on rows marked * (zeta, zeta_m), where the central difference is the estimate (autodiff "
-        "ignores the filter's sign() switching) and 'other' is autodiff. ! after 'other': the 95 % intervals "
-        "of the two estimates do not overlap (autodiff misses how switching instants move; the central "
-        "difference is then the better estimate)."),
-        f"at the gains: {mets}",
-        (f"{report['paths']} paths of {report['t_final']:g} s in {report['groups']} groups (one noise seed each), "
-        f"central-difference step {report['fd_step']:g} in log p, risk tau {report['risk_tau']:g}; "
-        f"{report['failed_paths']} paths failed"),
-    ]
-    return "\n".join(lines)
+    """The report as a table of at most WIDTH columns: per parameter its value and, per metric, the
+    estimate ± the half-width of its interval, marked '!' where the two estimators disagree; then the
+    metrics at the gains. Both estimates and their intervals are in the report (the JSON)."""
+    names = [m for m in METRICS if m in report["metrics"]]  # a report of fewer metrics prints those
+    rows = report["sensitivity"]
+    labels = {k: k + ("*" if r["estimate_from"] == "central difference" else "") for k, r in rows.items()}
+    cells = {k: [_cell(r, m) for m in names] for k, r in rows.items()}
+    heads = [f"d {m}" for m in names]
+    wl = max(len("param"), *(len(v) for v in labels.values()))
+    wv = max(len("value"), *(len(_value(r["value"])) for r in rows.values()))
+    wc = [max(len(heads[q]), *(len(c[q]) for c in cells.values())) for q in range(len(names))]
+    head = f"{'param':<{wl}} {'value':>{wv}}  " + " ".join(f"{h:<{w}}" for h, w in zip(heads, wc, strict=True))
+    lines = [head.rstrip(), "-" * len(head.rstrip())]
+    for k, r in rows.items():
+        line = f"{labels[k]:<{wl}} {_value(r['value']):>{wv}}  " + " ".join(
+            f"{c:<{w}}" for c, w in zip(cells[k], wc, strict=True))
+        lines.append(line.rstrip())
+    return "\n".join(lines + ["", *_notes(report, names)])
 
 
-# ---------------------------------------------------------------------------- command line
-def _parser() -> argparse.ArgumentParser:
-    from .cli import _Parser, _scenario_args
-
-    p = _Parser(prog="cfc-sensitivity", description="d metric / d log(gain) for every design parameter, by pathwise "
-                "gradients and central differences on common random numbers, with 95 %% intervals.")
-    p.add_argument("gains", type=Path, help="a gains JSON file (a cfc-tune gains.json, or {c, a, gamma, sigma, zeta})")
-    _scenario_args(p)
-    p.add_argument("--paths", type=int, default=256, help="paths in all (default 256)")
-    p.add_argument("--groups", type=int, help="groups of paths, one noise seed each, for the intervals "
-                   "(default min(8, paths))")
-    p.add_argument("--fd-step", type=float, default=0.05, help="central-difference step in log p (default 0.05)")
-    p.add_argument("--risk-tau", type=float, default=0.1, help="width tau of the risk measure's soft hinge (default 0.1)")
-    p.add_argument("--json", type=Path, required=True, help="write the report to this JSON file")
-    p.add_argument("--plot", type=Path, help="also write a bar chart of the estimates (PNG)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of `cfc-sensitivity`. Returns 0, or 2 on bad input (before any simulation)."""
-    from .cli import Progress, _allow_recompiles, _fail, _interrupted, load_gains_file, _resolve_scenario
-    from .config import load_config
-    from .io import write_json
-    from .verify import check_feasible
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = _parser().parse_args(argv)
-    torch.set_num_threads(max(1, args.threads))
-    try:
-        if args.json.is_dir():
-            raise SensitivityError(f"--json {args.json} is a folder; give a file name, e.g. {args.json / 'sens.json'}")
-        cfg = load_config(args.config) if args.config else None
-        scenario, _ = _resolve_scenario(args, cfg)
-        if not args.gains.is_file():
-            raise SensitivityError(f"{args.gains}: no such gains file; give a gains JSON (e.g. a cfc-tune gains.json)")
-        gains, _ = load_gains_file(args.gains, scenario.n)
-        settings = SensitivitySettings(paths=args.paths, groups=args.groups, t_final=scenario.t_final, dt=scenario.dt,
-                                       fd_step=args.fd_step, risk_tau=args.risk_tau,
-                                       seed=0 if args.seed is None else args.seed,
-                                       compile=True if args.compile is None else args.compile)
-        seed_for(settings.seed, "verify", settings.n_groups - 1)
-        if gains.population is not None:
-            raise SensitivityError(f"{args.gains} holds a population of gains; give one candidate")
-        gains.broadcast(scenario.n, dtype=torch.float64, device="cpu")
-        reasons = check_feasible(scenario, scenario.t_final, args.allow_infeasible)
-    except (ValueError, SeedError) as exc:
-        return _fail(str(exc))
-    _allow_recompiles(settings.compile)
-    bar = Progress(2 * settings.n_groups, label="sensitivity", enabled=not args.no_progress)
-    print(f"cfc-sensitivity: {args.gains} on {scenario.name}, {settings.paths} paths of {scenario.t_final:g} s "
-          f"(dt {scenario.dt:g}) in {settings.n_groups} groups, seed {settings.seed}", file=sys.stderr)
-    try:
-        report = sensitivity(scenario, gains, settings, progress=lambda d, t: bar.update(d))
-    except KeyboardInterrupt:
-        bar.close()
-        print("\ninterrupted", file=sys.stderr)
-        return _interrupted()
-    report["gains_file"] = str(args.gains)
-    report["command"] = shlex.join(["cfc-sensitivity", *argv])
-    report["warnings"] = reasons
-    print(format_table(report))
-    write_json(args.json, report)
-    print(f"wrote {args.json}")
-    if args.plot:
-        from .plots import plot_sensitivity
-
-        plot_sensitivity(report, args.plot)
-        print(f"wrote {args.plot}")
-    return 0
+def _notes(report: dict[str, Any], names: list[str]) -> list[str]:
+    legend = ("d M: d M / d log p, the estimate ± the half-width of its 95 % interval; by autodiff (pathwise "
+              "gradient), but on rows marked * (zeta, zeta_m) by central difference (autodiff ignores the filter's "
+              "sign() switching). ! after an entry: the intervals of autodiff and of the central difference on "
+              "the same noise do not overlap (autodiff misses how switching instants move; the central difference "
+              "is then the better estimate). Both estimates and their intervals are in the JSON.")
+    run = (f"{report['paths']} paths of {report['t_final']:g} s in {report['groups']} groups (one noise seed each), "
+           f"central-difference step {report['fd_step']:g} in log p, risk tau {report['risk_tau']:g}; "
+           f"{report['failed_paths']} paths failed")
+    at = [f"  {name} {_value(v['value'])} [{_value(v['ci'][0])}, {_value(v['ci'][1])}]"
+          for name, v in ((m, report["metrics"][m]) for m in names)]
+    return [*textwrap.wrap(legend, WIDTH), "at the gains:", *at, *textwrap.wrap(run, WIDTH)]
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    import sys
+
+    print("error: tuning.sensitivity is the library; run the command as cfc-sensitivity ARGS, or "
+          "python -m tuning.cli.sensitivity ARGS", file=sys.stderr)
+    sys.exit(2)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -217,70 +218,88 @@ class TunerSettings:
             else:
                 raise ValueError(f"TunerSettings.risk = {self.risk!r}; give a RiskConstraint (or None for the "
                                  "margin-penalty objective alone)")
-        def pos_int(name: str, allow_zero: bool = False) -> None:
-            v = getattr(self, name)
-            ok = isinstance(v, int) and not isinstance(v, bool) and (v >= 0 if allow_zero else v >= 1)
-            if not ok:
-                raise ValueError(f"TunerSettings.{name} = {v!r}; give an int >= {0 if allow_zero else 1}")
-
-        pos_int("iterations", allow_zero=True)
-        pos_int("paths")
-        pos_int("check_paths")
-        pos_int("check_every", allow_zero=True)
-        pos_int("warmup", allow_zero=True)
-        pos_int("seed", allow_zero=True)
-        for name in ("horizon", "dt"):
-            v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"TunerSettings.{name} = {v!r}; give seconds > 0 (or None for the scenario's)")
-        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"TunerSettings.lr = {self.lr!r}; give a learning rate > 0, e.g. 0.05")
-        if not (0 < self.lr_final <= 1):
-            raise ValueError(f"TunerSettings.lr_final = {self.lr_final!r}; give a fraction in (0, 1]")
-        if not (isinstance(self.adam_eps, (int, float)) and self.adam_eps > 0 and math.isfinite(self.adam_eps)):
-            raise ValueError(f"TunerSettings.adam_eps = {self.adam_eps!r}; give a positive number, e.g. 1e-3 "
-                             "(about the size of the gradient entries that matter) or 1e-8 (torch's default)")
-        if self.grad_clip is not None and not (self.grad_clip > 0):
-            raise ValueError(f"TunerSettings.grad_clip = {self.grad_clip!r}; give a norm > 0 or None")
-        for name, allowed in (("dtype", ("float32", "float64")), ("optimizer", _OPTIMISERS),
-                              ("lr_schedule", _SCHEDULES), ("noise", _NOISE)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"TunerSettings.{name} = {getattr(self, name)!r}; choose one of {', '.join(allowed)}")
-        if self.grad_checkpoint is not None:
-            pos_int("grad_checkpoint")
+        _check(self, _CHECKS_BEFORE_ZEROTH_ORDER)
         zo = (self.zeroth_order,) if isinstance(self.zeroth_order, str) else tuple(self.zeroth_order)
         bad = [n for n in zo if n not in GAIN_NAMES]
         if bad:
             raise ValueError(f"TunerSettings.zeroth_order = {self.zeroth_order!r}: unknown gain(s) {bad}; "
                              f"choose from {', '.join(GAIN_NAMES)} (or none)")
         object.__setattr__(self, "zeroth_order", zo)
-        if not (1.0 <= self.penalty_growth and 1.0 <= self.penalty_cap < math.inf):
-            raise ValueError(f"TunerSettings.penalty_growth = {self.penalty_growth!r}, penalty_cap = "
-                             f"{self.penalty_cap!r}; give factors >= 1 (1: no growth)")
-        if not (0.0 <= self.margin_step < 1.0 and 0.0 <= self.margin_floor < 1.0):
-            raise ValueError(f"TunerSettings.margin_step = {self.margin_step!r}, margin_floor = {self.margin_floor!r}; "
-                             "give fractions in [0, 1)")
-        if not (isinstance(self.fd_step, (int, float)) and 0 < self.fd_step < 1):
-            raise ValueError(f"TunerSettings.fd_step = {self.fd_step!r}; give a step in θ (log-gain) units in (0, 1)")
-        if self.patience is not None:
-            pos_int("patience")
-        if not (isinstance(self.frontier_checks, int) and not isinstance(self.frontier_checks, bool)
-                and 0 <= self.frontier_checks <= 20):
-            raise ValueError(f"TunerSettings.frontier_checks = {self.frontier_checks!r}; give a number of checks "
-                             "in 0..20 (0: no frontier bisection), e.g. 3")
-        if self.backtrack is not None and not (0.0 < self.backtrack <= 1.0):
-            raise ValueError(f"TunerSettings.backtrack = {self.backtrack!r}; give a learning-rate factor in (0, 1], "
-                             "e.g. 0.5, or None to keep going from a failed iterate")
-        if self.claim_power is not None and not (isinstance(self.claim_power, float) and 0.0 < self.claim_power < 1.0):
-            raise ValueError(f"TunerSettings.claim_power = {self.claim_power!r}; give the least predicted probability "
-                             "that the held-out verification passes, in (0, 1) (default 0.95), or None for the "
-                             "check_tail_level rule")
-        if self.check_tail_level is not None and not (0.0 < self.check_tail_level < 1.0):
-            raise ValueError(f"TunerSettings.check_tail_level = {self.check_tail_level!r}; give a probability in "
-                             "(0, 1), e.g. 1e-4, or None to select on the violation count alone")
+        _check(self, _CHECKS_AFTER_ZEROTH_ORDER)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def _int_at_least(low: int) -> Callable[[Any], bool]:
+    return lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= low
+
+
+def _seconds_or_none(v: Any) -> bool:
+    return v is None or (isinstance(v, (int, float)) and math.isfinite(v) and v > 0)
+
+
+def _one_of(allowed: tuple[str, ...]) -> tuple[Callable[[Any], bool], str]:
+    return (lambda v: v in allowed), f"choose one of {', '.join(allowed)}"
+
+
+def _or_none(ok: Callable[[Any], bool]) -> Callable[[Any], bool]:
+    return lambda v: v is None or ok(v)
+
+
+#: TunerSettings' checks, in order: (field or fields, predicate of their values, the fix). A
+#: failing check raises "TunerSettings.<field> = <value>[, <field> = <value>]; <fix>".
+_Check = tuple[str | tuple[str, ...], Callable[..., bool], str]
+_CHECKS_BEFORE_ZEROTH_ORDER: tuple[_Check, ...] = (
+    ("iterations", _int_at_least(0), "give an int >= 0"),
+    ("paths", _int_at_least(1), "give an int >= 1"),
+    ("check_paths", _int_at_least(1), "give an int >= 1"),
+    ("check_every", _int_at_least(0), "give an int >= 0"),
+    ("warmup", _int_at_least(0), "give an int >= 0"),
+    ("seed", _int_at_least(0), "give an int >= 0"),
+    ("horizon", _seconds_or_none, "give seconds > 0 (or None for the scenario's)"),
+    ("dt", _seconds_or_none, "give seconds > 0 (or None for the scenario's)"),
+    ("lr", lambda v: isinstance(v, (int, float)) and math.isfinite(v) and v > 0,
+     "give a learning rate > 0, e.g. 0.05"),
+    ("lr_final", lambda v: 0 < v <= 1, "give a fraction in (0, 1]"),
+    ("adam_eps", lambda v: isinstance(v, (int, float)) and v > 0 and math.isfinite(v),
+     "give a positive number, e.g. 1e-3 (about the size of the gradient entries that matter) or 1e-8 "
+     "(torch's default)"),
+    ("grad_clip", _or_none(lambda v: v > 0), "give a norm > 0 or None"),
+    ("dtype", *_one_of(("float32", "float64"))),
+    ("optimizer", *_one_of(_OPTIMISERS)),
+    ("lr_schedule", *_one_of(_SCHEDULES)),
+    ("noise", *_one_of(_NOISE)),
+    ("grad_checkpoint", _or_none(_int_at_least(1)), "give an int >= 1"),
+)
+_CHECKS_AFTER_ZEROTH_ORDER: tuple[_Check, ...] = (
+    (("penalty_growth", "penalty_cap"), lambda growth, cap: 1.0 <= growth and 1.0 <= cap < math.inf,
+     "give factors >= 1 (1: no growth)"),
+    (("margin_step", "margin_floor"), lambda step, floor: 0.0 <= step < 1.0 and 0.0 <= floor < 1.0,
+     "give fractions in [0, 1)"),
+    ("fd_step", lambda v: isinstance(v, (int, float)) and 0 < v < 1,
+     "give a step in θ (log-gain) units in (0, 1)"),
+    ("patience", _or_none(_int_at_least(1)), "give an int >= 1"),
+    ("frontier_checks", lambda v: _int_at_least(0)(v) and v <= 20,
+     "give a number of checks in 0..20 (0: no frontier bisection), e.g. 3"),
+    ("backtrack", _or_none(lambda v: 0.0 < v <= 1.0),
+     "give a learning-rate factor in (0, 1], e.g. 0.5, or None to keep going from a failed iterate"),
+    ("claim_power", _or_none(lambda v: isinstance(v, float) and 0.0 < v < 1.0),
+     "give the least predicted probability that the held-out verification passes, in (0, 1) (default 0.95), or "
+     "None for the check_tail_level rule"),
+    ("check_tail_level", _or_none(lambda v: 0.0 < v < 1.0),
+     "give a probability in (0, 1), e.g. 1e-4, or None to select on the violation count alone"),
+)
+
+
+def _check(settings: TunerSettings, checks: tuple[_Check, ...]) -> None:
+    """Raise ValueError at the first check that fails, naming the field(s), the value(s) and the fix."""
+    for fields, ok, fix in checks:
+        names = (fields,) if isinstance(fields, str) else fields
+        values = [getattr(settings, name) for name in names]
+        if not ok(*values):
+            shown = ", ".join(f"{name} = {value!r}" for name, value in zip(names, values, strict=True))
+            raise ValueError(f"TunerSettings.{shown}; {fix}")
 
 
 def minibatch_horizon(scenario: Scenario, settings: TunerSettings) -> tuple[float, float]:

@@ -36,6 +36,7 @@ from . import distributed
 from .ledger import Ledger, LedgerError, current_folder, key_id, path_in, verification_key
 from .screen import SCREEN_MARGIN, simulate_screened
 from .seeds import seed_for
+from .threads import available_cores, intra_op_threads, probe_threads
 
 __all__ = ["VerificationReport", "VerificationSettings", "as_designs", "check_feasible", "relook", "structure_groups",
            "verify", "verify_population"]
@@ -88,6 +89,11 @@ class VerificationSettings:
             of float64, the other paths' tracking and effort sums float32's. "exact" runs every
             path in float64.
         screen_margin: the margin δ of the screen (tuning.screen.SCREEN_MARGIN, measured).
+        threads: torch intra-op threads for the batches; None (default): when two or more batches
+            are to run on a machine with several cores (and one process), a short probe of the
+            first batch's work times 1 thread and all cores and keeps the faster (tuning.threads);
+            the report says which. Results do not depend on it (the step has no reduction over
+            paths).
     """
 
     paths: int = 3000
@@ -107,8 +113,13 @@ class VerificationSettings:
     cvar_beta: float | None = None
     precision: str = "screened"
     screen_margin: float = SCREEN_MARGIN
+    threads: int | None = None
 
     def __post_init__(self) -> None:
+        if self.threads is not None and not (isinstance(self.threads, int) and not isinstance(self.threads, bool)
+                                             and self.threads >= 1):
+            raise ValueError(f"VerificationSettings.threads = {self.threads!r}; give an int >= 1, or None to measure "
+                             "1 thread against all cores on a short probe and keep the faster")
         if self.precision not in ("screened", "exact"):
             raise ValueError(f"VerificationSettings.precision = {self.precision!r}; use 'screened' (float32 with "
                              "float64 re-runs near the bounds, the default) or 'exact' (every path in float64)")
@@ -175,6 +186,8 @@ class VerificationReport:
             paths, at the same level and confidence, passes (cfc_torch.pass_probability: the
             posterior predictive of the observed count under a Jeffreys prior). How likely the
             claim survives someone else's run; an estimate, not part of the claim.
+        threads, thread_probe: the intra-op threads the batches ran with, and the probe's seconds
+            per thread count when they were measured (VerificationSettings.threads).
     """
 
     verified: bool
@@ -206,6 +219,8 @@ class VerificationReport:
     precision: str = "exact"
     float64_reruns: int = 0
     rerun_pass_probability: float | None = None
+    threads: int = 1
+    thread_probe: dict[str, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -522,6 +537,39 @@ def _open_ledger(ledger: str | os.PathLike | None, key: dict[str, Any], role: st
     return book, records
 
 
+#: The least work (path-steps) of a verification for which the thread probe runs (~10 s on one core).
+PROBE_MIN_PATH_STEPS = 5e7
+
+
+def _choose_threads(scenario: Scenario, designs: list[Design], s: VerificationSettings, seeds: list[int], left: int,
+                    t_final: float, dt: float, group: Any) -> tuple[int, dict[str, float] | None]:
+    """(intra-op threads for the batches, the probe's seconds per count or None): settings.threads
+    if given; else, with two or more batches left, several cores, one process and at least
+    PROBE_MIN_PATH_STEPS of work, the faster of 1 and all cores on 300 steps of the first
+    batch's first population (tuning.threads); else the process's own setting."""
+    if s.threads is not None:
+        return s.threads, None
+    cores = available_cores()
+    work = s.paths * float(t_final) / float(dt)  # path-steps: a probe pays only where the phase takes a while
+    if left < 2 or cores < 2 or work < PROBE_MIN_PATH_STEPS or distributed.world_size(group) > 1:
+        return torch.get_num_threads(), None
+    first = structure_groups(designs, list(range(len(designs))))[0]
+    gains = [designs[i].gains for i in first]
+    pop = Gains.stack(gains, kb_default=scenario.kb) if len(first) > 1 else gains[0]
+    sc = designs[first[0]].scenario(scenario)
+    dtype = torch.float32 if s.screened or s.dtype == "float32" else torch.float64
+    horizon = min(float(t_final), 300 * float(dt))
+
+    def run() -> None:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", ScenarioWarning)
+            cfc_torch.simulate(sc, pop, t_final=horizon, dt=dt, n_paths=min(s.batch, s.paths), seed=seeds[0],
+                               dtype=dtype, record_every=None, compile=s.compile)
+
+    best, times = probe_threads(run, (1, cores))
+    return best, {str(k): v for k, v in times.items()}
+
+
 def verify_population(
     scenario: Scenario,
     candidates: list[Gains | Design],
@@ -581,8 +629,10 @@ def verify_population(
                                paths=min(s.batch, s.paths - b * s.batch), t_final=t_final, dt=dt, dtype=dtype, s=s,
                                keep=keep, tag=tag)
 
-    _rounds(tally, len(seeds), simulate, tag=tag, book=book, group=group,
-            progress=None if progress is None else lambda: progress(tally.done, s.paths))
+    threads, probe = _choose_threads(scenario, designs, s, seeds, len(seeds) - len(tally.seeds), t_final, dt, group)
+    with intra_op_threads(threads):
+        _rounds(tally, len(seeds), simulate, tag=tag, book=book, group=group,
+                progress=None if progress is None else lambda: progress(tally.done, s.paths))
     acc, stopped, seeds_used, engine = tally.acc, tally.stopped, tally.seeds, tally.engine
     wall = time.perf_counter() - t0
     out = []
@@ -599,7 +649,7 @@ def verify_population(
             worst_ratio_cvar=a.cvar(s.cvar_beta), precision="screened" if s.screened else "exact",
             float64_reruns=tally.rerun,
             rerun_pass_probability=cfc_torch.pass_probability(a.k, a.paths, a.paths, s.level, s.confidence)
-            if a.paths else None,
+            if a.paths else None, threads=threads, thread_probe=probe,
         ))
     return out
 
