@@ -166,6 +166,280 @@ def _barrier_bounds(basis, basis_rate, offset, amplitude, n: int) -> tuple[list,
     return kb, kb_dot
 
 
+class _Signals(NamedTuple):
+    """The signal row at t_k, split by SIG_COLUMNS: scalars of shape () and rows per channel."""
+
+    t: torch.Tensor
+    xd: torch.Tensor
+    xd_dot: torch.Tensor
+    kc: tuple[torch.Tensor, ...]  # n values ()
+    kb: list[torch.Tensor]  # n rows (P, 1)
+    kb_dot: list[torch.Tensor]  # n rows (P, 1)
+    w_int: torch.Tensor
+    w_late: torch.Tensor
+
+
+class _Dyn(NamedTuple):
+    """The dynamic fields of the carry (or of its Euler candidate) as rows, each (P, M)."""
+
+    x: tuple | list  # n rows
+    w: tuple | list  # n-1 rows
+    z2: tuple | list  # n-1 rows
+    r: tuple | list  # n rows
+    theta: tuple | list  # n rows
+    eta: tuple | list  # m rows, the controller variant's state
+
+
+class _Health(NamedTuple):
+    """Which paths run at t_k, each (P, M): alive (not failed before t_k), alive_now (alive and
+    healthy at t_k), bad_now (alive and failing at t_k), state_ok (every state within the limit);
+    v (P, M): the control, 0 on paths not alive at t_k and where it is non-finite."""
+
+    alive: torch.Tensor
+    alive_now: torch.Tensor
+    bad_now: torch.Tensor
+    state_ok: torch.Tensor
+    v: torch.Tensor
+
+
+class _Ratios(NamedTuple):
+    """Constraint ratios at t_k, n rows (P, M) each: |x_i|, |ξ_i|, |x_i|/kc_i, |ξ_i|/kb_i; over
+    (P, M): some |x_i| >= kc_i."""
+
+    ax: list[torch.Tensor]
+    axi: list[torch.Tensor]
+    q_x: list[torch.Tensor]
+    q_xi: list[torch.Tensor]
+    over: torch.Tensor
+
+
+class _Stops(NamedTuple):
+    """The failure and violation fields of the next carry, each (P, M) (see LoopState)."""
+
+    failed: torch.Tensor
+    t_failed: torch.Tensor
+    status: torch.Tensor
+    violated: torch.Tensor
+    t_violated: torch.Tensor
+
+
+def _flat(fields) -> tuple[torch.Tensor, ...]:
+    return tuple(r for f in fields for r in f)
+
+
+def _pack(rows, stack: bool):
+    """A channel field of the next carry: one (w, P, M) tensor, or (stack=False) the tuple of its rows."""
+    return torch.stack(rows, 0) if stack else tuple(rows)
+
+
+def _signals_at(sig: torch.Tensor, gains: tuple[torch.Tensor, ...], n: int) -> _Signals:
+    """The signals at t_k from the row ``sig`` (cols,), with kb_i and k̇b_i formed from the gains' table."""
+    terms = gains[7].shape[0] // n
+    col = SIG_COLUMNS(n, terms)
+    t = sig[col["t"]][0]
+    xd, xd_dot = sig[col["xd"]][0], sig[col["xd_dot"]][0]
+    kc = sig[col["kc"]].unbind(0)
+    kb, kb_dot = _barrier_bounds(sig[col["kb_basis"]].unbind(0), sig[col["kb_basis_rate"]].unbind(0),
+                                 gains[6].unbind(0), gains[7].unbind(0), n)
+    w_int, w_late = sig[col["w_int"]][0], sig[col["w_late"]][0]
+    return _Signals(t, xd, xd_dot, kc, kb, kb_dot, w_int, w_late)
+
+
+def _health(state: LoopState, laws, rows: tuple[torch.Tensor, ...], state_limit: float) -> _Health:
+    """Failure at t_k (module docstring): some K_i <= 0, a state row of ``rows`` non-finite or
+    beyond ``state_limit``, or v non-finite."""
+    alive = ~state.failed
+    state_ok = _all_ok(rows, limit=state_limit)
+    v_finite = torch.isfinite(laws.v)
+    ok_now = laws.barrier_ok & v_finite & state_ok
+    bad_now = alive & ~ok_now
+    alive_now = alive & ok_now
+    zero = torch.zeros_like(laws.v)
+    v = torch.where(alive_now, torch.where(v_finite, laws.v, zero), zero)
+    return _Health(alive, alive_now, bad_now, state_ok, v)
+
+
+def _constraint_ratios(X, xi, kc, kb) -> _Ratios:
+    """|x_i|/kc_i, |ξ_i|/kb_i and the constraint check at t_k (SPEC §6).
+
+    The check compares |x_i| >= kc_i, not the ratio |x_i|/kc_i >= 1, which misses a bound
+    kc_i <= 0 (a scenario simulated with allow_infeasible).
+    """
+    n = len(X)
+    ax = [xr.abs() for xr in X]
+    axi = [xr.abs() for xr in xi]
+    q_x = [ax[i] / kc[i] for i in range(n)]
+    q_xi = [axi[i] / kb[i] for i in range(n)]
+    over = ax[0] >= kc[0]
+    for i in range(1, n):
+        over = over | (ax[i] >= kc[i])
+    return _Ratios(ax, axi, q_x, q_xi, over)
+
+
+def _running_summaries(state: LoopState, hl: _Health, e, u, cr: _Ratios, s: _Signals, cfg: StepConfig,
+                       stack: bool) -> dict:
+    """The summaries of LoopState after index k: left Riemann sums (weight w_int dt) over paths
+    alive at t_k, maxima and minima over paths not failed before t_k. e, u: (P, M)."""
+    alive, v, n = hl.alive, hl.v, len(cr.ax)
+    wa = hl.alive_now.to(e.dtype) * (s.w_int * cfg.dt)
+    e2, u2, v2 = e * e, u * u, v * v
+    onset = cfg.barrier_onset
+    bx = _sum([torch.relu(q - onset) ** 2 for q in cr.q_x])
+    bxi = _sum([torch.relu(q - onset) ** 2 for q in cr.q_xi])
+
+    def running(old: torch.Tensor, rows, fn):  # fn: torch.maximum or torch.minimum
+        return _pack([torch.where(alive, fn(o, r_), o) for o, r_ in zip(_rows(old), rows, strict=True)], stack)
+
+    return dict(
+        int_e2=state.int_e2 + wa * e2,
+        int_e2_late=state.int_e2_late + wa * s.w_late * e2,
+        int_e_late=state.int_e_late + wa * s.w_late * e,
+        int_u2=state.int_u2 + wa * u2,
+        int_v2=state.int_v2 + wa * v2,
+        barrier_x=state.barrier_x + wa * bx,
+        barrier_xi=state.barrier_xi + wa * bxi,
+        max_abs_e=torch.where(alive, torch.maximum(state.max_abs_e, e.abs()), state.max_abs_e),
+        max_abs_u=torch.where(alive, torch.maximum(state.max_abs_u, u.abs()), state.max_abs_u),
+        max_abs_v=torch.where(alive, torch.maximum(state.max_abs_v, v.abs()), state.max_abs_v),
+        peak_x=running(state.peak_x, cr.q_x, torch.maximum),
+        peak_xi=running(state.peak_xi, cr.q_xi, torch.maximum),
+        min_margin_x=running(state.min_margin_x, [s.kc[i] - cr.ax[i] for i in range(n)], torch.minimum),
+        min_margin_xi=running(state.min_margin_xi, [s.kb[i] - cr.axi[i] for i in range(n)], torch.minimum),
+    )
+
+
+def _record(state: LoopState, laws, xd, W, v, u, e) -> Record:
+    """The values at s_k: channel fields (w, P, M) (w = [x_d, w_2..w_n]), v, u, e (P, M)."""
+    B = e.shape
+    return Record(x=_whole(state.x), xi=torch.stack(laws.xi, 0), r=_whole(state.r), theta=_whole(state.theta),
+                  w=torch.stack([xd.expand(B), *W], 0), v=v, u=u, eta=_whole(state.eta, e))
+
+
+def _failures_at_tk(state: LoopState, hl: _Health, barrier_ok, t) -> tuple[torch.Tensor, ...]:
+    """(failed, status, t_now, t_failed), each (P, M), after the checks at t_k."""
+    failed = state.failed | hl.bad_now
+    status = _stop_reason(state.status, hl.bad_now, hl.state_ok, barrier_ok)
+    t_now = t.expand_as(state.t_failed)
+    t_failed = torch.where(hl.bad_now, t_now, state.t_failed)
+    return failed, status, t_now, t_failed
+
+
+def _violations(state: LoopState, hit, t_hit) -> tuple[torch.Tensor, torch.Tensor]:
+    """(violated, t_violated): a path is violated from its first hit on, at that hit's time t_hit."""
+    violated = state.violated | hit
+    t_violated = torch.where(hit & ~state.violated, t_hit, state.t_violated)
+    return violated, t_violated
+
+
+def _euler_maruyama(plant, t, X, x_whole, u, eps, dt: float) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """x_{k+1} = x_k + (x_{i+1} + f_i(x_k)) dt + Σ_j h_ij(x_k) ΔW_j, with x_{n+1} = u (eq. 1).
+
+    Returns the candidate rows (P, M) and h (n, r, P, M). x_whole: the carry's x (n, P, M);
+    eps: ε_k (M, r), ΔW_k = sqrt(dt) ε_k shared over P.
+
+    The user's plant sees x as (paths, n), one transposed view of the channels-first carry per
+    call, and runs in the carry's layout (plant.evaluate_channels_first): its outputs come back
+    channels first, (n, *B) and (n, r, *B), and its gradients stay in rows. A (paths, n) buffer
+    anywhere in the step (a plant's stack(dim=-1), or one view shared by drift and diffusion,
+    whose gradients add up in that layout) makes inductor's loops strided and stops it
+    vectorising them.
+    """
+    n, nr = plant.n, plant.r
+    B = X[0].shape
+    f, h = evaluate_channels_first(plant, t, x_whole.reshape(n, -1))
+    f = f.reshape(n, *B).unbind(0)
+    h = h.reshape(n, nr, *B)
+    dW = eps * (dt**0.5)  # (M, r), shared over P
+    x_c = []
+    for i in range(n):
+        noise = _sum([h[i, j] * dW[:, j] for j in range(nr)])
+        chain = X[i + 1] if i < n - 1 else u
+        x_c.append(X[i] + (chain + f[i]) * dt + noise)
+    return x_c, h
+
+
+def _filter_update(command_filter, W, Z2, laws, zeta, zeta_m, dt: float) -> tuple[list, list]:
+    """(w_{k+1}, ζ_{2,k+1}) of the command filter (13) for channels 2..n, n-1 rows (P, M) each."""
+    w_c, z2_c = [], []
+    for j in range(len(W)):
+        wj, zj = command_filter.update(W[j], Z2[j], laws.alpha[j], laws.wdot[j + 1], zeta, zeta_m, dt)
+        w_c.append(wj)
+        z2_c.append(zj)
+    return w_c, z2_c
+
+
+def _candidate(sc: Scenario, t, rows: _Dyn, x_whole, u, laws, eps, zeta, zeta_m,
+               dt: float) -> tuple[_Dyn, torch.Tensor]:
+    """The Euler / Euler-Maruyama candidate at t_{k+1}, derivatives at s_k (SPEC §4 step 4), and
+    the plant's h (n, r, P, M) at s_k."""
+    x_c, h = _euler_maruyama(sc.plant, t, rows.x, x_whole, u, eps, dt)
+    w_c, z2_c = _filter_update(sc.command_filter, rows.w, rows.z2, laws, zeta, zeta_m, dt)
+    r_c = [rows.r[i] + dt * laws.r_dot[i] for i in range(len(rows.r))]  # (26), (40), (54)
+    th_c = [rows.theta[i] + dt * laws.theta_dot[i] for i in range(len(rows.theta))]  # (27), (41), (55)
+    eta_c = [y + dt * d_ for y, d_ in zip(rows.eta, laws.eta_dot, strict=True)]
+    return _Dyn(x_c, w_c, z2_c, r_c, th_c, eta_c), h
+
+
+def _failures_at_tk1(state: LoopState, alive_now, cand_ok, over, hit, at_tk, t_now,
+                     dt: float) -> tuple[torch.Tensor, torch.Tensor, _Stops]:
+    """A path alive at t_k whose candidate is non-finite fails at t_{k+1} (PathStatus.NON_FINITE).
+
+    at_tk: (failed, t_failed, status) after the checks at t_k. Returns alive_next (the paths
+    that take their candidate), hit (a hit at t_k or a failure at t_{k+1}) and the stops.
+    """
+    failed, t_failed, status = at_tk
+    alive_next = alive_now & cand_ok
+    late_fail = alive_now & ~cand_ok
+    t_failed = torch.where(late_fail, t_now + dt, t_failed)
+    failed = failed | late_fail
+    status = torch.where(late_fail, _NON_FINITE, status)
+    t_hit = torch.where(late_fail & ~over, t_now + dt, t_now)
+    hit = hit | late_fail
+    return alive_next, hit, _Stops(failed, t_failed, status, *_violations(state, hit, t_hit))
+
+
+def _bridge_log_survival(state: LoopState, keep_alive, hit, X, x_c, h, kc, dt: float, like) -> torch.Tensor:
+    """log P(no crossing of ±kc_i between t_k and t_{k+1}), accumulated over the steps (P, M).
+
+    Probability that x_i crossed ±kc_i between t_k and t_{k+1} given both ends inside
+    (Gobet 2000; NUMERICS.md): p = exp(-2 d_k d_{k+1} / (σ_i² h)), σ_i² = Σ_j h_ij². Only paths
+    alive at t_k (keep_alive), not hit and not violated before add to it; no gradient.
+    """
+    n, nr = len(X), h.shape[1]
+    log_surv = state.log_survival
+    with torch.no_grad():
+        p_tot = torch.zeros_like(like)
+        for i in range(n):
+            var = _sum([h[i, j] * h[i, j] for j in range(nr)]) * dt
+            var_s = torch.where(var > 0, var, torch.ones_like(var))
+            x0d, x1d = X[i].detach(), x_c[i].detach()
+            for sgn in (1.0, -1.0):
+                d0 = kc[i] - sgn * x0d
+                d1 = kc[i] - sgn * x1d
+                inside = (d0 > 0) & (d1 > 0) & (var > 0)
+                arg = torch.where(inside, -2.0 * d0 * d1 / var_s, torch.full_like(d0, -torch.inf))
+                p_tot = p_tot + torch.exp(arg)
+        p_tot = torch.clamp(p_tot, max=1.0 - 1e-12)
+        keep = keep_alive & ~hit & ~state.violated
+        return torch.where(keep, log_surv + torch.log1p(-p_tot), log_surv)
+
+
+def _next_carry(state: LoopState, rows: _Dyn, cand: _Dyn, alive_next, stops: _Stops, new: dict, like,
+                stack: bool) -> LoopState:
+    """The carry at t_{k+1}: the candidate where alive_next, else the old rows (frozen)."""
+
+    def carry(c_rows, old):
+        return _pack([torch.where(alive_next, cr, o) for cr, o in zip(c_rows, old, strict=True)], stack)
+
+    return state._replace(
+        x=carry(cand.x, rows.x), w=carry(cand.w, rows.w), z2=carry(cand.z2, rows.z2), r=carry(cand.r, rows.r),
+        theta=carry(cand.theta, rows.theta),
+        eta=carry(cand.eta, rows.eta) if rows.eta else (_whole(state.eta, like) if stack else ()),
+        failed=stops.failed, t_failed=stops.t_failed, status=stops.status, violated=stops.violated,
+        t_violated=stops.t_violated, **new,
+    )
+
+
 def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: tuple[torch.Tensor, ...],
          cfg: StepConfig, final: bool = False, stack: bool = True) -> tuple[LoopState, Record]:
     """Advance from index k to k+1 (or, with final=True, only evaluate index k).
@@ -185,155 +459,35 @@ def step(state: LoopState, sig: torch.Tensor, eps: torch.Tensor | None, gains: t
     and elementwise (sums and any/all over channels as chains of + and |/&, no channel axis,
     no stack until the new carry is assembled): under torch.compile the forward step is then
     one vectorised loop over the paths whose intermediates never go to a tensor buffer (with a
-    channel axis inductor cuts it into ~20 loops writing ~90 buffers).
+    channel axis inductor cuts it into ~20 loops writing ~90 buffers). The helpers it calls keep
+    that form; under torch.compile they inline into the one loop.
     """
     sc = cfg.scenario
-    n = sc.n
-    terms = gains[7].shape[0] // n
-    col = SIG_COLUMNS(n, terms)
-    t = sig[col["t"]][0]
-    xd, xd_dot = sig[col["xd"]][0], sig[col["xd_dot"]][0]
-    kc = sig[col["kc"]].unbind(0)
-    kb, kb_dot = _barrier_bounds(sig[col["kb_basis"]].unbind(0), sig[col["kb_basis_rate"]].unbind(0),
-                                 gains[6].unbind(0), gains[7].unbind(0), n)
-    w_int, w_late = sig[col["w_int"]][0], sig[col["w_late"]][0]
-    X, W, Z2, R, TH, ETA = (_rows(f) for f in (state.x, state.w, state.z2, state.r, state.theta, state.eta))
+    s = _signals_at(sig, gains, sc.n)
+    rows = _Dyn(*(_rows(f) for f in (state.x, state.w, state.z2, state.r, state.theta, state.eta)))
     c, a, gamma, sigma = (g.unbind(0) for g in gains[:4])
     zeta, zeta_m = gains[4], gains[5]
 
-    laws = law_rows(X, W, Z2, R, TH, xd, xd_dot, kb, kb_dot, (c, a, gamma, sigma, zeta, zeta_m),
-                    sc.command_filter, sc.fuzzy, sc.options, eta=ETA, variant_params=gains[8].unbind(0))
-    alive = ~state.failed
-    state_ok = _all_ok((*X, *W, *Z2, *R, *TH, *ETA), limit=cfg.state_limit)
-    v_finite = torch.isfinite(laws.v)
-    ok_now = laws.barrier_ok & v_finite & state_ok
-    bad_now = alive & ~ok_now
-    alive_now = alive & ok_now
-    zero = torch.zeros_like(laws.v)
-    v = torch.where(alive_now, torch.where(v_finite, laws.v, zero), zero)
-    u = sc.dead_zone(v)
-    e = X[0] - xd
-
-    # Constraint check at t_k (SPEC §6): |x_i| >= kc_i, or a failure at this index. Compared as
-    # |x_i| >= kc_i, not as the ratio |x_i|/kc_i >= 1, which misses a bound kc_i <= 0 (a scenario
-    # simulated with allow_infeasible).
-    ax = [xr.abs() for xr in X]
-    axi = [xr.abs() for xr in laws.xi]
-    q_x = [ax[i] / kc[i] for i in range(n)]
-    q_xi = [axi[i] / kb[i] for i in range(n)]
-    over = ax[0] >= kc[0]
-    for i in range(1, n):
-        over = over | (ax[i] >= kc[i])
-    hit = over | bad_now
-
-    # Running summaries: integrals over paths alive at t_k, maxima over paths not failed before t_k.
-    dt = cfg.dt
-    wa = alive_now.to(e.dtype) * (w_int * dt)
-    e2, u2, v2 = e * e, u * u, v * v
-    onset = cfg.barrier_onset
-    bx = _sum([torch.relu(q - onset) ** 2 for q in q_x])
-    bxi = _sum([torch.relu(q - onset) ** 2 for q in q_xi])
-
-    def pack(rows):
-        return torch.stack(rows, 0) if stack else tuple(rows)
-
-    def running(old: torch.Tensor, rows, fn):  # fn: torch.maximum or torch.minimum
-        return pack([torch.where(alive, fn(o, r_), o) for o, r_ in zip(_rows(old), rows, strict=True)])
-
-    new = dict(
-        int_e2=state.int_e2 + wa * e2,
-        int_e2_late=state.int_e2_late + wa * w_late * e2,
-        int_e_late=state.int_e_late + wa * w_late * e,
-        int_u2=state.int_u2 + wa * u2,
-        int_v2=state.int_v2 + wa * v2,
-        barrier_x=state.barrier_x + wa * bx,
-        barrier_xi=state.barrier_xi + wa * bxi,
-        max_abs_e=torch.where(alive, torch.maximum(state.max_abs_e, e.abs()), state.max_abs_e),
-        max_abs_u=torch.where(alive, torch.maximum(state.max_abs_u, u.abs()), state.max_abs_u),
-        max_abs_v=torch.where(alive, torch.maximum(state.max_abs_v, v.abs()), state.max_abs_v),
-        peak_x=running(state.peak_x, q_x, torch.maximum),
-        peak_xi=running(state.peak_xi, q_xi, torch.maximum),
-        min_margin_x=running(state.min_margin_x, [kc[i] - ax[i] for i in range(n)], torch.minimum),
-        min_margin_xi=running(state.min_margin_xi, [kb[i] - axi[i] for i in range(n)], torch.minimum),
-    )
-    B = e.shape
-    x_whole = _whole(state.x)
-    rec = Record(x=x_whole, xi=torch.stack(laws.xi, 0), r=_whole(state.r), theta=_whole(state.theta),
-                 w=torch.stack([xd.expand(B), *W], 0), v=v, u=u, eta=_whole(state.eta, e))
-
-    failed = state.failed | bad_now
-    status = _stop_reason(state.status, bad_now, state_ok, laws.barrier_ok)
-    t_now = t.expand_as(state.t_failed)
-    t_failed = torch.where(bad_now, t_now, state.t_failed)
+    # the control laws (25)-(27), (39)-(41), (53)-(55) at s_k, channel by channel
+    laws = law_rows(rows.x, rows.w, rows.z2, rows.r, rows.theta, s.xd, s.xd_dot, s.kb, s.kb_dot,
+                    (c, a, gamma, sigma, zeta, zeta_m), sc.command_filter, sc.fuzzy, sc.options, eta=rows.eta,
+                    variant_params=gains[8].unbind(0))
+    hl = _health(state, laws, _flat(rows), cfg.state_limit)
+    u = sc.dead_zone(hl.v)
+    e = rows.x[0] - s.xd
+    cr = _constraint_ratios(rows.x, laws.xi, s.kc, s.kb)
+    hit = cr.over | hl.bad_now  # a constraint crossed, or a failure, at t_k
+    new = _running_summaries(state, hl, e, u, cr, s, cfg, stack)
+    rec = _record(state, laws, s.xd, rows.w, hl.v, u, e)
+    failed, status, t_now, t_failed = _failures_at_tk(state, hl, laws.barrier_ok, s.t)
     if final:
-        violated = state.violated | hit
-        t_violated = torch.where(hit & ~state.violated, t_now, state.t_violated)
+        violated, t_violated = _violations(state, hit, t_now)
         return state._replace(failed=failed, t_failed=t_failed, status=status, violated=violated,
                               t_violated=t_violated, **new), rec
 
-    # Euler / Euler-Maruyama candidate, derivatives at s_k (SPEC §4 step 4).
-    nr = sc.plant.r
-    # The user's plant (eq. 1) sees x as (paths, n), one transposed view of the channels-first
-    # carry per call, and runs in the carry's layout (plant.evaluate_channels_first): its
-    # outputs come back channels first, (n, *B) and (n, r, *B), and its gradients stay in rows.
-    # A (paths, n) buffer anywhere in the step (a plant's stack(dim=-1), or one view shared by
-    # drift and diffusion, whose gradients add up in that layout) makes inductor's loops strided
-    # and stops it vectorising them.
-    f, h = evaluate_channels_first(sc.plant, t, x_whole.reshape(n, -1))
-    f = f.reshape(n, *B).unbind(0)
-    h = h.reshape(n, nr, *B)
-    dW = eps * (dt**0.5)  # (M, r), shared over P
-    x_c = []
-    for i in range(n):
-        noise = _sum([h[i, j] * dW[:, j] for j in range(nr)])
-        chain = X[i + 1] if i < n - 1 else u
-        x_c.append(X[i] + (chain + f[i]) * dt + noise)
-    w_c, z2_c = [], []
-    for j in range(n - 1):
-        wj, zj = sc.command_filter.update(W[j], Z2[j], laws.alpha[j], laws.wdot[j + 1], zeta, zeta_m, dt)
-        w_c.append(wj)
-        z2_c.append(zj)
-    r_c = [R[i] + dt * laws.r_dot[i] for i in range(n)]
-    th_c = [TH[i] + dt * laws.theta_dot[i] for i in range(n)]
-    eta_c = [h_ + dt * d_ for h_, d_ in zip(ETA, laws.eta_dot, strict=True)]
-    cand_ok = _all_ok((*x_c, *w_c, *z2_c, *r_c, *th_c, *eta_c))
-    alive_next = alive_now & cand_ok
-    late_fail = alive_now & ~cand_ok
-    t_failed = torch.where(late_fail, t_now + dt, t_failed)
-    failed = failed | late_fail
-    status = torch.where(late_fail, _NON_FINITE, status)
-    t_hit = torch.where(late_fail & ~over, t_now + dt, t_now)
-    hit = hit | late_fail
-    violated = state.violated | hit
-    t_violated = torch.where(hit & ~state.violated, t_hit, state.t_violated)
-
-    log_surv = state.log_survival
-    if cfg.brownian_bridge:
-        # Probability that x_i crossed ±kc_i between t_k and t_{k+1} given both ends inside
-        # (Gobet 2000; NUMERICS.md): p = exp(-2 d_k d_{k+1} / (σ_i² h)), σ_i² = Σ_j h_ij².
-        with torch.no_grad():
-            p_tot = torch.zeros_like(e)
-            for i in range(n):
-                var = _sum([h[i, j] * h[i, j] for j in range(nr)]) * dt
-                var_s = torch.where(var > 0, var, torch.ones_like(var))
-                x0d, x1d = X[i].detach(), x_c[i].detach()
-                for sgn in (1.0, -1.0):
-                    d0 = kc[i] - sgn * x0d
-                    d1 = kc[i] - sgn * x1d
-                    inside = (d0 > 0) & (d1 > 0) & (var > 0)
-                    arg = torch.where(inside, -2.0 * d0 * d1 / var_s, torch.full_like(d0, -torch.inf))
-                    p_tot = p_tot + torch.exp(arg)
-            p_tot = torch.clamp(p_tot, max=1.0 - 1e-12)
-            keep = alive_now & ~hit & ~state.violated
-            log_surv = torch.where(keep, log_surv + torch.log1p(-p_tot), log_surv)
-    new["log_survival"] = log_surv
-
-    def carry(cand, old):
-        return pack([torch.where(alive_next, cr, o) for cr, o in zip(cand, old, strict=True)])
-
-    nxt = state._replace(
-        x=carry(x_c, X), w=carry(w_c, W), z2=carry(z2_c, Z2), r=carry(r_c, R), theta=carry(th_c, TH),
-        eta=carry(eta_c, ETA) if ETA else (_whole(state.eta, e) if stack else ()),
-        failed=failed, t_failed=t_failed, status=status, violated=violated, t_violated=t_violated, **new,
-    )
-    return nxt, rec
+    cand, h = _candidate(sc, s.t, rows, rec.x, u, laws, eps, zeta, zeta_m, cfg.dt)
+    alive_next, hit, stops = _failures_at_tk1(state, hl.alive_now, _all_ok(_flat(cand)), cr.over, hit,
+                                              (failed, t_failed, status), t_now, cfg.dt)
+    new["log_survival"] = (_bridge_log_survival(state, hl.alive_now, hit, rows.x, cand.x, h, s.kc, cfg.dt, e)
+                           if cfg.brownian_bridge else state.log_survival)
+    return _next_carry(state, rows, cand, alive_next, stops, new, e, stack), rec

@@ -111,7 +111,8 @@ def _check_variant(sc: Scenario, gains: Gains) -> list[tuple[str, int]]:
     return layout
 
 
-def _initial_state(sc: Scenario, P: int, M: int, dtype, device, variant_params: torch.Tensor | None = None) -> LoopState:
+def _initial_state(sc: Scenario, P: int, M: int, dtype, device,
+                   variant_params: torch.Tensor | None = None) -> LoopState:
     """The carry at t = 0; variant_params (g, P, 1), the variant's parameters, give its initial
     state where it depends on them (None: the scenario has no variant)."""
     n = sc.n
@@ -152,6 +153,148 @@ def _segment(state: LoopState, sig: torch.Tensor, eps: torch.Tensor, gains, cfg:
         if record_mask[j]:
             recs.append(rec)
     return state, recs
+
+
+def _check_run(sc, gains, t_final: float | None, dt: float | None, record_every,
+               checkpoint_every) -> tuple[float, float, int]:
+    """(t_final, dt, steps) of the run (defaults: the scenario's).
+
+    ScenarioError for a scenario or gains of the wrong type, a horizon that is not a whole
+    number of steps, or a bad record_every or checkpoint_every.
+    """
+    if not isinstance(sc, Scenario):
+        raise ScenarioError(f"scenario is a {type(sc).__name__}; pass a cfc_torch.Scenario (see cfc_torch.presets)")
+    if not isinstance(gains, Gains):
+        raise ScenarioError(f"gains is a {type(gains).__name__}; pass cfc_torch.Gains (e.g. scenario.paper_gains)")
+    t_final = sc.t_final if t_final is None else t_final
+    dt = sc.dt if dt is None else dt
+    for name, val in (("t_final", t_final), ("dt", dt)):
+        if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+            raise ScenarioError(f"{name} = {val!r}; it must be a finite number of seconds > 0")
+    steps = round(t_final / dt)
+    if steps < 1 or abs(steps * dt - t_final) > 1e-9 * max(1.0, t_final):
+        raise ScenarioError(f"t_final = {t_final} is not a whole number of steps dt = {dt}; pick t_final = k * dt")
+    if record_every is not None and (not isinstance(record_every, int) or record_every < 1):
+        raise ScenarioError(f"record_every = {record_every!r}; give an int >= 1, or None to record no trajectory")
+    if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
+        raise ScenarioError(f"checkpoint_every = {checkpoint_every!r}; give an int >= 1 (e.g. 200) or None")
+    return t_final, dt, steps
+
+
+def _noise(sc: Scenario, noise, *, steps: int, t_final: float, dt: float, n_paths, seed, rng: str, dtype,
+           device) -> tuple[torch.Tensor | None, NoiseStream | None, int, torch.dtype, torch.device]:
+    """The run's noise, given or drawn from a seed (explicit randomness, nothing seeded globally).
+
+    Returns (noise (steps, M, r) or None, the seeded stream or None, M, dtype, device): given
+    noise sets the dtype and device unless they are given (then they must agree). NoiseError
+    for noise of the wrong shape, dtype or device, non-finite noise, or missing n_paths/seed.
+    """
+    if noise is None:
+        if n_paths is None or seed is None:
+            raise NoiseError("without noise=..., pass both n_paths and seed (randomness is explicit)")
+        dtype = torch.float64 if dtype is None else dtype
+        device = torch.device("cpu") if device is None else torch.device(device)
+        stream = NoiseStream(n_paths, sc.plant.r, seed, dtype=dtype, device=device, rng=rng, steps=steps,
+                             prefetch=True)
+        return None, stream, n_paths, dtype, device
+    if rng != "cpu":
+        raise NoiseError(f"rng = {rng!r} applies to seeded noise, but noise=... was given; drop rng or noise")
+    if not isinstance(noise, torch.Tensor) or noise.dim() != 3:
+        shape = tuple(noise.shape) if isinstance(noise, torch.Tensor) else type(noise).__name__
+        raise NoiseError(f"noise has shape {shape}; expected (steps, paths, r) = ({steps}, paths, {sc.plant.r})")
+    if noise.shape[0] != steps or noise.shape[2] != sc.plant.r:
+        raise NoiseError(
+            f"noise has shape {tuple(noise.shape)}; expected ({steps}, paths, {sc.plant.r}) for t_final = {t_final}, "
+            f"dt = {dt} and r = {sc.plant.r}"
+        )
+    if not noise.is_floating_point():
+        raise NoiseError(f"noise has dtype {noise.dtype}; pass standard normal floats")
+    bad = ~torch.isfinite(noise)
+    if bool(bad.any()):
+        k, m, j = (int(i) for i in bad.nonzero()[0])
+        raise NoiseError(
+            f"noise[{k}, {m}, {j}] = {float(noise[k, m, j])} is not finite; ε must be finite standard normal "
+            "draws (a non-finite increment would put NaN into every gradient)"
+        )
+    if dtype is not None and noise.dtype != dtype:
+        raise NoiseError(f"noise has dtype {noise.dtype} but dtype = {dtype}; cast the noise or drop dtype")
+    noise = noise.contiguous()  # the compiled loop passes rows like its first (contiguous) one
+    device = noise.device if device is None else torch.device(device)
+    if noise.device != device:
+        raise NoiseError(f"noise is on {noise.device} but device = {device}; move the noise or drop device")
+    M = noise.shape[1]
+    if n_paths is not None and n_paths != M:
+        raise NoiseError(f"n_paths = {n_paths} but noise has {M} paths; drop n_paths or match it")
+    return noise, None, M, noise.dtype, device
+
+
+def _check_dtype(sc: Scenario, dtype: torch.dtype, device: torch.device) -> None:
+    """ScenarioError unless dtype is float32/float64; the plant checked in the run's dtype and device."""
+    if dtype not in (torch.float32, torch.float64):
+        raise ScenarioError(f"dtype = {dtype}; use torch.float64 or torch.float32")
+    if dtype != torch.float64 or device.type != "cpu":
+        # The scenario checked its plant in float64 on the CPU; check it in the run's dtype too.
+        sc.plant.check(sc.initial.x.to(dtype=dtype, device=device)[None].expand(2, sc.n).clone())
+
+
+def _step_setup(sc: Scenario, gains: Gains, P: int, dtype, device, *, dt: float, barrier_onset: float,
+                state_limit: float, brownian_bridge: bool) -> tuple[tuple[torch.Tensor, ...], StepConfig, Callable]:
+    """(the step's gains tuple, its StepConfig, the barrier bounds' basis) for P candidates.
+
+    The gains tuple: (c, a, gamma, sigma) (n, P, 1), (zeta, zeta_m) (P, 1), the barrier bounds'
+    offsets (n, P, 1) and amplitudes (n·K, P, 1), the variant's parameters (g, P, 1).
+    """
+    layout = _check_variant(sc, gains)
+    c_, a_, gam_, sig_, zeta_, zeta_m_ = gains.broadcast(sc.n, dtype=dtype, device=device)
+    basis, kb_off, kb_amp = _barrier_design(sc, gains, P, dtype, device)
+    var = gains.broadcast_variant(layout, sc.n, dtype=dtype, device=device).unsqueeze(-1)  # (g, P, 1)
+    g = (*(t.t().unsqueeze(-1) for t in (c_, a_, gam_, sig_)), zeta_, zeta_m_, kb_off, kb_amp, var)
+    cfg = StepConfig(scenario=sc, dt=float(dt), barrier_onset=float(barrier_onset), state_limit=float(state_limit),
+                     brownian_bridge=bool(brownian_bridge))
+    return g, cfg, basis
+
+
+def _trajectories(recs: list[Record], P: int | None, recorded: bool) -> dict[str, torch.Tensor | None]:
+    """Result's trajectories from the records: (T', [P,] M[, n]) each, None when nothing is recorded."""
+    traj = {}
+    for name in ("x", "xi", "r", "theta", "w", "v", "u", "eta"):
+        if not recorded:
+            traj[name] = None
+        else:
+            stacked = torch.stack([getattr(rr, name) for rr in recs], dim=0)  # (T', [n,] P, M)
+            if stacked.dim() == 4:
+                stacked = stacked.permute(0, 2, 3, 1)
+            traj[name] = stacked if P is not None else stacked.squeeze(1)
+    return traj
+
+
+def _result(state: LoopState, recs: list[Record], rec_rows: list[int], *, P: int | None, steps: int, dt: float,
+            dtype, device, record_every: int | None, brownian_bridge: bool, barrier_onset: float,
+            reasons: list[str], engine: EngineInfo) -> Result:
+    """The Result of a run: the final carry's summaries and the records taken at rec_rows."""
+
+    def out(tensor: torch.Tensor) -> torch.Tensor:  # (P, M) or channels-first (n, P, M) -> ([P], M[, n])
+        if tensor.dim() == 3:
+            tensor = tensor.permute(1, 2, 0)
+        return tensor if P is not None else tensor.squeeze(0)
+
+    traj = _trajectories(recs, P, record_every is not None)
+    bridge = None
+    if brownian_bridge:
+        bridge = out(-torch.expm1(state.log_survival))
+    return Result(
+        t=(torch.tensor(rec_rows, dtype=torch.float64) * dt).to(dtype=dtype, device=device) if record_every else None,
+        **traj,
+        status=out(state.status).to(torch.int64), failed=out(state.failed), t_failed=out(state.t_failed),
+        violated=out(state.violated), t_violated=out(state.t_violated), int_e2=out(state.int_e2),
+        int_e2_late=out(state.int_e2_late), int_e_late=out(state.int_e_late), int_u2=out(state.int_u2),
+        int_v2=out(state.int_v2), barrier_x=out(state.barrier_x), barrier_xi=out(state.barrier_xi),
+        max_abs_e=out(state.max_abs_e), max_abs_u=out(state.max_abs_u), max_abs_v=out(state.max_abs_v),
+        peak_x=out(state.peak_x), peak_xi=out(state.peak_xi), min_margin_x=out(state.min_margin_x),
+        min_margin_xi=out(state.min_margin_xi), bridge_crossing=bridge,
+        t_final=float(steps * dt), dt=float(dt), steps=steps, barrier_onset=float(barrier_onset),
+        warnings=tuple(reasons), engine=engine, final_state=state,
+    )
 
 
 def simulate(
@@ -207,85 +350,21 @@ def simulate(
     Raises:
         GainsError, ScenarioError, NoiseError, InfeasibleScenarioError (all ValueError).
     """
+    t_final, dt, steps = _check_run(scenario, gains, t_final, dt, record_every, checkpoint_every)
     sc = scenario
-    if not isinstance(sc, Scenario):
-        raise ScenarioError(f"scenario is a {type(sc).__name__}; pass a cfc_torch.Scenario (see cfc_torch.presets)")
-    if not isinstance(gains, Gains):
-        raise ScenarioError(f"gains is a {type(gains).__name__}; pass cfc_torch.Gains (e.g. scenario.paper_gains)")
-    t_final = sc.t_final if t_final is None else t_final
-    dt = sc.dt if dt is None else dt
-    for name, val in (("t_final", t_final), ("dt", dt)):
-        if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
-            raise ScenarioError(f"{name} = {val!r}; it must be a finite number of seconds > 0")
-    steps = round(t_final / dt)
-    if steps < 1 or abs(steps * dt - t_final) > 1e-9 * max(1.0, t_final):
-        raise ScenarioError(f"t_final = {t_final} is not a whole number of steps dt = {dt}; pick t_final = k * dt")
-    if record_every is not None and (not isinstance(record_every, int) or record_every < 1):
-        raise ScenarioError(f"record_every = {record_every!r}; give an int >= 1, or None to record no trajectory")
-    if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
-        raise ScenarioError(f"checkpoint_every = {checkpoint_every!r}; give an int >= 1 (e.g. 200) or None")
-
     reasons = sc.require_feasible(t_final) + _check_barrier_design(sc, gains, t_final)
     for msg in reasons:
         warnings.warn(f"{sc.name}: {msg}", ScenarioWarning, stacklevel=2)
-
-    # Noise: given, or drawn from a seed (explicit randomness, nothing seeded globally).
-    if noise is not None:
-        if rng != "cpu":
-            raise NoiseError(f"rng = {rng!r} applies to seeded noise, but noise=... was given; drop rng or noise")
-        if not isinstance(noise, torch.Tensor) or noise.dim() != 3:
-            shape = tuple(noise.shape) if isinstance(noise, torch.Tensor) else type(noise).__name__
-            raise NoiseError(f"noise has shape {shape}; expected (steps, paths, r) = ({steps}, paths, {sc.plant.r})")
-        if noise.shape[0] != steps or noise.shape[2] != sc.plant.r:
-            raise NoiseError(
-                f"noise has shape {tuple(noise.shape)}; expected ({steps}, paths, {sc.plant.r}) for t_final = {t_final}, "
-                f"dt = {dt} and r = {sc.plant.r}"
-            )
-        if not noise.is_floating_point():
-            raise NoiseError(f"noise has dtype {noise.dtype}; pass standard normal floats")
-        bad = ~torch.isfinite(noise)
-        if bool(bad.any()):
-            k, m, j = (int(i) for i in bad.nonzero()[0])
-            raise NoiseError(
-                f"noise[{k}, {m}, {j}] = {float(noise[k, m, j])} is not finite; ε must be finite standard normal "
-                "draws (a non-finite increment would put NaN into every gradient)"
-            )
-        if dtype is not None and noise.dtype != dtype:
-            raise NoiseError(f"noise has dtype {noise.dtype} but dtype = {dtype}; cast the noise or drop dtype")
-        dtype = noise.dtype
-        noise = noise.contiguous()  # the compiled loop passes rows like its first (contiguous) one
-        device = noise.device if device is None else torch.device(device)
-        if noise.device != device:
-            raise NoiseError(f"noise is on {noise.device} but device = {device}; move the noise or drop device")
-        M = noise.shape[1]
-        if n_paths is not None and n_paths != M:
-            raise NoiseError(f"n_paths = {n_paths} but noise has {M} paths; drop n_paths or match it")
-        stream = None
-    else:
-        if n_paths is None or seed is None:
-            raise NoiseError("without noise=..., pass both n_paths and seed (randomness is explicit)")
-        dtype = torch.float64 if dtype is None else dtype
-        device = torch.device("cpu") if device is None else torch.device(device)
-        M = n_paths
-        stream = NoiseStream(M, sc.plant.r, seed, dtype=dtype, device=device, rng=rng, steps=steps, prefetch=True)
-    if dtype not in (torch.float32, torch.float64):
-        raise ScenarioError(f"dtype = {dtype}; use torch.float64 or torch.float32")
-    if dtype != torch.float64 or device.type != "cpu":
-        # The scenario checked its plant in float64 on the CPU; check it in the run's dtype too.
-        sc.plant.check(sc.initial.x.to(dtype=dtype, device=device)[None].expand(2, sc.n).clone())
+    noise, stream, M, dtype, device = _noise(sc, noise, steps=steps, t_final=t_final, dt=dt, n_paths=n_paths,
+                                             seed=seed, rng=rng, dtype=dtype, device=device)
+    _check_dtype(sc, dtype, device)
 
     P = gains.population
-    layout = _check_variant(sc, gains)
-    c_, a_, gam_, sig_, zeta_, zeta_m_ = gains.broadcast(sc.n, dtype=dtype, device=device)
     Pn = 1 if P is None else P
-    basis, kb_off, kb_amp = _barrier_design(sc, gains, Pn, dtype, device)
-    var = gains.broadcast_variant(layout, sc.n, dtype=dtype, device=device).unsqueeze(-1)  # (g, P, 1)
-    # (n, P, 1) x4, (P, 1) x2, the barrier bounds (n, P, 1) and (n·K, P, 1), the variant's (g, P, 1)
-    g = (*(t.t().unsqueeze(-1) for t in (c_, a_, gam_, sig_)), zeta_, zeta_m_, kb_off, kb_amp, var)
-    cfg = StepConfig(scenario=sc, dt=float(dt), barrier_onset=float(barrier_onset), state_limit=float(state_limit),
-                     brownian_bridge=bool(brownian_bridge))
+    g, cfg, basis = _step_setup(sc, gains, Pn, dtype, device, dt=dt, barrier_onset=barrier_onset,
+                                state_limit=state_limit, brownian_bridge=brownian_bridge)
     sig = _signals(sc, steps, dt, basis, dtype, device)
-    state = _initial_state(sc, Pn, M, dtype, device, var)
+    state = _initial_state(sc, Pn, M, dtype, device, g[8])
 
     need_grad = torch.is_grad_enabled() and any(t.requires_grad for t in g)
     engine = EngineInfo(kind=EngineKind.EAGER)
@@ -306,36 +385,9 @@ def simulate(
     if record_every is not None:
         recs.append(last)
         rec_rows.append(steps)
-
-    def out(tensor: torch.Tensor) -> torch.Tensor:  # (P, M) or channels-first (n, P, M) -> ([P], M[, n])
-        if tensor.dim() == 3:
-            tensor = tensor.permute(1, 2, 0)
-        return tensor if P is not None else tensor.squeeze(0)
-
-    traj = {}
-    for name in ("x", "xi", "r", "theta", "w", "v", "u", "eta"):
-        if record_every is None:
-            traj[name] = None
-        else:
-            stacked = torch.stack([getattr(rr, name) for rr in recs], dim=0)  # (T', [n,] P, M)
-            if stacked.dim() == 4:
-                stacked = stacked.permute(0, 2, 3, 1)
-            traj[name] = stacked if P is not None else stacked.squeeze(1)
-    bridge = None
-    if brownian_bridge:
-        bridge = out(-torch.expm1(state.log_survival))
-    return Result(
-        t=(torch.tensor(rec_rows, dtype=torch.float64) * dt).to(dtype=dtype, device=device) if record_every else None,
-        **traj,
-        status=out(state.status).to(torch.int64), failed=out(state.failed), t_failed=out(state.t_failed),
-        violated=out(state.violated), t_violated=out(state.t_violated), int_e2=out(state.int_e2),
-        int_e2_late=out(state.int_e2_late), int_e_late=out(state.int_e_late), int_u2=out(state.int_u2), int_v2=out(state.int_v2), barrier_x=out(state.barrier_x),
-        barrier_xi=out(state.barrier_xi), max_abs_e=out(state.max_abs_e), max_abs_u=out(state.max_abs_u),
-        max_abs_v=out(state.max_abs_v), peak_x=out(state.peak_x), peak_xi=out(state.peak_xi),
-        min_margin_x=out(state.min_margin_x), min_margin_xi=out(state.min_margin_xi), bridge_crossing=bridge,
-        t_final=float(steps * dt), dt=float(dt), steps=steps, barrier_onset=float(barrier_onset),
-        warnings=tuple(reasons), engine=engine, final_state=state,
-    )
+    return _result(state, recs, rec_rows, P=P, steps=steps, dt=dt, dtype=dtype, device=device,
+                   record_every=record_every, brownian_bridge=brownian_bridge, barrier_onset=barrier_onset,
+                   reasons=reasons, engine=engine)
 
 
 def _rollout(eng, engine: EngineInfo, state: LoopState, sig, g, cfg: StepConfig, take: Callable, *, steps: int, M: int,
@@ -351,7 +403,9 @@ def _rollout(eng, engine: EngineInfo, state: LoopState, sig, g, cfg: StepConfig,
     if eng is not None and need_grad and record_every is None:
         segment = checkpoint_every or auto_segment(state, steps)
         state = rollout_with_adjoint(eng, state, sig[:steps], take(0, steps), g, segment=segment)
-        return state, recs, rec_rows, EngineInfo(kind=EngineKind.COMPILED_ADJOINT)
+        # an eager engine (compiling switched off, or a compiler that failed) runs the same adjoint, unfused
+        fused = EngineInfo(kind=EngineKind.COMPILED_ADJOINT) if eng.name == "compiled" else engine
+        return state, recs, rec_rows, fused
     if eng is not None and need_grad:  # recording trajectories with gradients: autograd through the eager step
         engine = EngineInfo(kind=EngineKind.EAGER, fallback_reason="compiled path has no gradient with recorded "
                             "trajectories; use record_every=None")

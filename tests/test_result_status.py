@@ -122,6 +122,16 @@ def test_engine_kinds_and_their_text(ex1, fake_compiler, monkeypatch):
         off = C.simulate(sc, sc.paper_gains, compile=True, **kw)
     assert (off.engine.kind, off.engine.fallback_reason) == (EngineKind.EAGER, "compile disabled by CFC_TORCH_NO_COMPILE")
     assert str(off.engine) == "eager (compile disabled by CFC_TORCH_NO_COMPILE)"
+    # with a gradient the adjoint runs on the eager step and says so, with the same gradient
+    c_off = c.detach().clone().requires_grad_(True)
+    grad_off = C.simulate(sc, dataclasses.replace(sc.paper_gains, c=c_off), compile=True, **kw)
+    assert (grad_off.engine.kind, grad_off.engine.fallback_reason) == (EngineKind.EAGER,
+                                                                       "compile disabled by CFC_TORCH_NO_COMPILE")
+    (g_off,) = torch.autograd.grad(grad_off.int_e2.mean(), [c_off])
+    c_ref = c.detach().clone().requires_grad_(True)
+    (g_ref,) = torch.autograd.grad(C.simulate(sc, dataclasses.replace(sc.paper_gains, c=c_ref), **kw).int_e2.mean(),
+                                   [c_ref])
+    torch.testing.assert_close(g_off, g_ref, rtol=1e-9, atol=1e-14)
 
 
 def test_a_compiler_failure_falls_back_with_its_reason(ex1, fake_compiler):
