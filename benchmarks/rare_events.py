@@ -23,7 +23,7 @@ import math
 
 import torch
 
-__all__ = ["ce_update", "log_likelihood_ratio", "mixture_log_weight", "shift", "is_estimate"]
+__all__ = ["ce_update", "exponential_tail", "log_likelihood_ratio", "mixture_log_weight", "shift", "is_estimate"]
 
 
 def shift(eps: torch.Tensor, mu: torch.Tensor, window: int) -> torch.Tensor:
@@ -71,3 +71,53 @@ def is_estimate(log_w: torch.Tensor, hit: torch.Tensor) -> tuple[float, float]:
     v = torch.where(hit, torch.exp(log_w), torch.zeros_like(log_w))
     n = v.numel()
     return float(v.mean()), float(v.std(unbiased=True) / math.sqrt(n)) if n > 1 else math.inf
+
+
+def exponential_tail(top: list[float], n: int, *, k: int, level: float = 1.0) -> float:
+    """Estimated P(R >= level) for a path's worst ratio R, from the largest ratios of n paths, with an
+    exponential tail (the comparison of benchmarks/risk_calibration.py; cfc_torch.tail_exceedance
+    fits the shape).
+
+    Peaks-over-threshold with an exponential tail (the generalised Pareto family with shape
+    0, the usual domain of attraction of maxima of diffusions): with u the (k+1)-th largest
+    ratio and β the mean excess of the k largest over u,
+
+        P(R >= level) ≈ (k / n) · exp(-(level - u) / β)      (level > u),
+
+    and the empirical fraction of ratios >= level when more than k of them are. A few ratios
+    beyond the bound enter the mean excess like any other, so candidates that each show one
+    violating path are still ranked by the rest of their tail. The default k = n/25 comes from
+    example 1 (8 gain sets, 3,000 paths of 30 s each, seeds outside every tuning role):
+    with k = n/100 the estimates of one gain set on three batches of 1,000 paths spread over
+    up to 6 decades (the top few paths are rare excursions, not an exponential tail); with
+    n/25 within about one decade. Sets that violated on 1 and 3 of the 3,000 paths had
+    estimates over 1e-4 on their clean batches; sets with none, 6e-7 to 8e-5. Good for
+    ranking candidates, not a bound.
+
+    Args:
+        top: the largest per-path ratios (any order; at least k + 1 of them, or all n; when
+            more than k reach the level, pass all of those, since their count is the answer).
+        n: paths the ratios came from.
+        k: exceedances used (default `tail_k(n)` = max(10, n // 25)).
+        level: the bound, as a ratio (1: the constraint itself).
+
+    Returns:
+        the estimate in [0, 1].
+    """
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n = {n!r}: the number of paths must be an int >= 1")
+    # A non-finite ratio (a diverged path) counts as beyond every bound; mapped before sorting,
+    # since NaN has no place in a sort order.
+    vals = sorted((v if math.isfinite(v) else math.inf for v in map(float, top)), reverse=True)
+    if len(vals) > n:
+        raise ValueError(f"tail_exceedance: {len(vals)} ratios for n = {n} paths; give at most n")
+    k = min(k, len(vals) - 1)
+    if k < 2:
+        raise ValueError(f"tail_exceedance needs at least 3 ratios (got {len(vals)}); run more paths")
+    u = vals[k]
+    if u >= level:  # more than k paths at or beyond the bound: the empirical fraction says it
+        return sum(v >= level for v in vals) / n
+    beta = sum(v - u for v in vals[:k]) / k
+    if beta <= 0.0:
+        return 0.0
+    return (k / n) * math.exp(-(level - u) / beta)

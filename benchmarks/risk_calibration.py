@@ -18,9 +18,9 @@ numbers, when started again with the same arguments.
     python benchmarks/risk_calibration.py --out benchmarks/results/risk_calibration   # ~1.5 h on one core
     python benchmarks/risk_calibration.py --out ... --report-only                      # from the ledgers
 
-Estimators (see `estimators`): the exponential peaks-over-threshold rule of
-cfc_torch.tail_exceedance (k = n/25, the tuner's before), the generalised Pareto tail with a
-fitted shape (cfc_torch.stats.gpd_exceedance, maximum likelihood, k = n/25 and n/10), the plain
+Estimators (see `estimators`): peaks over threshold with an exponential tail (k = n/25,
+benchmarks/rare_events.exponential_tail), the generalised Pareto tail with a fitted shape
+(cfc_torch.tail_exceedance, censored maximum likelihood, k = n/25 and n/10), the plain
 fraction k/n for reference, and importance sampling of the Wiener increments (benchmarks/rare_events.py:
 a mean shift per 1 s window fitted by the cross-entropy method, in a defensive mixture with the
 nominal noise), on as many paths per estimate as a check batch has.
@@ -45,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
 
 import cfc_torch as C  # noqa: E402
-from cfc_torch.stats import gpd_exceedance, tail_exceedance, tail_k  # noqa: E402
+from cfc_torch.stats import tail_exceedance  # noqa: E402
 import rare_events  # noqa: E402
 from tuning.ledger import Ledger  # noqa: E402
 from tuning.screen import simulate_screened, worst_ratio  # noqa: E402
@@ -66,7 +66,7 @@ def designs() -> dict[str, tuple[C.Scenario, C.Gains]]:
         out[f"paper structure, c_1 x {f:g}"] = (ex1, dataclasses.replace(tuned, c=c))
     integral = C.load_design((RES / "paper_example_1_integral_tuned.json").read_text())
     sc_i = integral.scenario(ex1)
-    for f in (1.6, 1.9):
+    for f in (1.3, 1.45):
         c = integral.gains.c.clone()
         c[0] *= f
         out[f"integral action, c_1 x {f:g}"] = (sc_i, dataclasses.replace(integral.gains, c=c))
@@ -159,10 +159,14 @@ def run_importance_sampling(ds, out: Path, batches: int, paths: int, simulate: b
                "variant": None if sc.options.variant is None else sc.options.variant.to_dict(), "paths": paths,
                "window": IS_WINDOW, "alpha": IS_ALPHA, "ce_iterations": IS_CE_ITERATIONS, "elite": IS_ELITE,
                "run_seed": RUN_SEED, "torch": torch.__version__, "cfc_torch": C.__version__}
-        book = Ledger.open(out / f"is-{d_index}.jsonl", json.loads(json.dumps(key)))
-        t0 = time.perf_counter()
+        path = out / f"is-{d_index}.jsonl"
         total = IS_CE_ITERATIONS + batches
-        for j in range(len(book.records), total if simulate else 0):
+        if not simulate:  # read only (another process may be appending)
+            per[name] = _read_complete(path, key)[IS_CE_ITERATIONS:total]
+            continue
+        book = Ledger.open(path, json.loads(json.dumps(key)))
+        t0 = time.perf_counter()
+        for j in range(len(book.records), total):
             mu = torch.zeros(windows, sc.plant.r, dtype=torch.float64) if j == 0 else \
                 torch.tensor(book.records[min(j, IS_CE_ITERATIONS) - 1]["mu"], dtype=torch.float64)
             eps_path, log_w, W, hit = _is_batch(sc, g, mu, seed_for(RUN_SEED, "check", 1000 + 100 * d_index + j), paths)
@@ -193,11 +197,11 @@ def _read_complete(path: Path, key: dict) -> list[dict]:
 
 def estimators(W: list[float], n: int) -> dict[str, float]:
     """Each estimator's P(W >= 1) from one check batch's largest worst ratios (sorted, largest first)."""
-    k25 = tail_k(n)
+    k25, k10 = max(10, n // 25), max(10, n // 10)
     return {
-        "exponential POT, k = n/25": tail_exceedance(W[: max(k25 + 1, sum(v >= 1 for v in W))], n, k=k25),
-        "GPD fitted shape, k = n/25": gpd_exceedance(W, n, k=k25),
-        "GPD fitted shape, k = n/10": gpd_exceedance(W, n, k=max(10, n // 10)),
+        "exponential POT, k = n/25": rare_events.exponential_tail(W[: max(k25 + 1, sum(v >= 1 for v in W))], n, k=k25),
+        "GPD fitted shape, k = n/25": tail_exceedance(W, n, k=k25),
+        "GPD fitted shape, k = n/10": tail_exceedance(W, n, k=k10),
         "plain fraction": sum(v >= 1 for v in W) / n,
     }
 

@@ -2,8 +2,11 @@
 
 - `clopper_pearson_upper`, `paths_needed`: the binomial bound that *verification* claims.
 - `tail_exceedance`: a peaks-over-threshold estimate of P(worst ratio >= 1) from the largest
-  per-path ratios |x|/kc, |ξ|/kb. A heuristic for *selecting* candidates likely to pass a
-  verification (it sees past the paths run, where the binomial count cannot); never a claim.
+  per-path ratios |x|/kc, |ξ|/kb (a generalised Pareto tail with a fitted shape). For
+  *selecting* candidates likely to pass a verification (it sees past the paths run, where the
+  binomial count cannot); never a claim.
+- `pass_probability`, `pass_probability_at_rate`, `max_violations`: how likely a verification of
+  n fresh paths passes.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ import math
 
 import torch
 
-__all__ = ["clopper_pearson_upper", "gpd_exceedance", "max_violations", "pass_probability", "pass_probability_at_rate", "paths_needed",
+__all__ = ["clopper_pearson_upper", "max_violations", "pass_probability", "pass_probability_at_rate", "paths_needed",
            "tail_exceedance", "tail_k"]
 
 
@@ -123,7 +126,7 @@ def pass_probability(k: int, n: int, n_new: int, level: float, confidence: float
     return min(1.0, total)
 
 
-def gpd_exceedance(top: list[float], n: int, *, k: int | None = None, level: float = 1.0) -> float:
+def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: float = 1.0) -> float:
     """Estimated P(R >= level) for a path's worst ratio R: a generalised Pareto tail with a fitted shape.
 
     Peaks over threshold with u the (k+1)-th largest of the n ratios: the k exceedances
@@ -147,11 +150,11 @@ def gpd_exceedance(top: list[float], n: int, *, k: int | None = None, level: flo
         raise ValueError(f"n = {n!r}: the number of paths must be an int >= 1")
     vals = sorted((v if math.isfinite(v) else math.inf for v in map(float, top)), reverse=True)
     if len(vals) > n:
-        raise ValueError(f"gpd_exceedance: {len(vals)} ratios for n = {n} paths; give at most n")
+        raise ValueError(f"tail_exceedance: {len(vals)} ratios for n = {n} paths; give at most n")
     k = tail_k(n) if k is None else k
     k = min(k, len(vals) - 1)
     if k < 5:
-        raise ValueError(f"gpd_exceedance needs at least 6 ratios (got {len(vals)}); run more paths")
+        raise ValueError(f"tail_exceedance needs at least 6 ratios (got {len(vals)}); run more paths")
     u = vals[k]
     if u >= level:
         return sum(v >= level for v in vals) / n
@@ -204,59 +207,14 @@ def _gpd_fit(y: torch.Tensor, cens: torch.Tensor, c: float) -> tuple[float, floa
 
 
 #: The scatter of the in-loop estimate: the standard deviation of log10(estimate / truth) over
-#: 3,000-path check batches, measured by benchmarks/risk_calibration.py (docs/risk_calibration.md).
-TAIL_LOG10_SPREAD = 0.3
+#: 3,000-path check batches, the largest over the designs with rates in 1e-4 .. 1e-3 measured by
+#: benchmarks/risk_calibration.py (docs/risk_calibration.md).
+TAIL_LOG10_SPREAD = 0.35
 
 
 def tail_k(n: int) -> int:
-    """Exceedances `tail_exceedance` uses by default for n paths: max(10, n // 25)."""
-    return max(10, n // 25)
+    """Exceedances `tail_exceedance` uses by default for n paths: max(10, n // 10).
 
-
-def tail_exceedance(top: list[float], n: int, *, k: int | None = None, level: float = 1.0) -> float:
-    """Estimated P(R >= level) for a path's worst ratio R, from the largest ratios of n paths.
-
-    Peaks-over-threshold with an exponential tail (the generalised Pareto family with shape
-    0, the usual domain of attraction of maxima of diffusions): with u the (k+1)-th largest
-    ratio and β the mean excess of the k largest over u,
-
-        P(R >= level) ≈ (k / n) · exp(-(level - u) / β)      (level > u),
-
-    and the empirical fraction of ratios >= level when more than k of them are. A few ratios
-    beyond the bound enter the mean excess like any other, so candidates that each show one
-    violating path are still ranked by the rest of their tail. The default k = n/25 comes from
-    example 1 (8 gain sets, 3,000 paths of 30 s each, seeds outside every tuning role):
-    with k = n/100 the estimates of one gain set on three batches of 1,000 paths spread over
-    up to 6 decades (the top few paths are rare excursions, not an exponential tail); with
-    n/25 within about one decade. Sets that violated on 1 and 3 of the 3,000 paths had
-    estimates over 1e-4 on their clean batches; sets with none, 6e-7 to 8e-5. Good for
-    ranking candidates, not a bound.
-
-    Args:
-        top: the largest per-path ratios (any order; at least k + 1 of them, or all n; when
-            more than k reach the level, pass all of those, since their count is the answer).
-        n: paths the ratios came from.
-        k: exceedances used (default `tail_k(n)` = max(10, n // 25)).
-        level: the bound, as a ratio (1: the constraint itself).
-
-    Returns:
-        the estimate in [0, 1].
-    """
-    if not (isinstance(n, int) and n >= 1):
-        raise ValueError(f"n = {n!r}: the number of paths must be an int >= 1")
-    # A non-finite ratio (a diverged path) counts as beyond every bound; mapped before sorting,
-    # since NaN has no place in a sort order.
-    vals = sorted((v if math.isfinite(v) else math.inf for v in map(float, top)), reverse=True)
-    if len(vals) > n:
-        raise ValueError(f"tail_exceedance: {len(vals)} ratios for n = {n} paths; give at most n")
-    k = tail_k(n) if k is None else k
-    k = min(k, len(vals) - 1)
-    if k < 2:
-        raise ValueError(f"tail_exceedance needs at least 3 ratios (got {len(vals)}); run more paths")
-    u = vals[k]
-    if u >= level:  # more than k paths at or beyond the bound: the empirical fraction says it
-        return sum(v >= level for v in vals) / n
-    beta = sum(v - u for v in vals[:k]) / k
-    if beta <= 0.0:
-        return 0.0
-    return (k / n) * math.exp(-(level - u) / beta)
+    Measured on example 1 (benchmarks/risk_calibration.py, docs/risk_calibration.md): from 3,000
+    check paths, k = n/10 put the median estimate nearest the truth over rates 1e-4 to 1e-3."""
+    return max(10, n // 10)

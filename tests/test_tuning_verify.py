@@ -118,17 +118,31 @@ def test_tail_exceedance_recovers_an_exponential_tail():
     n = 20_000
     r = 0.5 + torch.empty(n, dtype=torch.float64).exponential_(1 / 0.05, generator=gen)
     r = r[r < 1.0][:n - 1].tolist() + [0.9]  # keep every ratio below the bound
-    top = sorted(r, reverse=True)[:1000]
+    top = sorted(r, reverse=True)[:3000]
     est = cfc_torch.tail_exceedance(top, len(r))
     assert 4.54e-5 / 2 < est < 4.54e-5 * 2
-    # the estimate falls as the tail moves away from the bound, and a hit is counted as such
-    # shifted down by 3 scales: the estimate falls by ~e^3 = 20
-    assert est / 40 < cfc_torch.tail_exceedance([x - 0.15 for x in top], len(r)) < est / 10
-    # one ratio beyond the bound raises the estimate (through the mean excess) but keeps it smooth
+    # the estimate falls as the tail moves away from the bound: shifted down by 3 scales, ~e^3 = 20
+    assert est / 60 < cfc_torch.tail_exceedance([x - 0.15 for x in top], len(r)) < est / 7
+    # one ratio beyond the bound (censored at it) raises the estimate but keeps it near the fit
     hit = cfc_torch.tail_exceedance([1.2] + top[:-1], len(r))
     assert est < hit < 1 / len(r)
-    many = [1.5] * 900 + top[:100]  # more than k = n/25 = 800 beyond the bound: the plain fraction
-    assert cfc_torch.tail_exceedance(many, len(r)) == pytest.approx(900 / len(r))
+    many = [1.5] * 2100 + top[:900]  # more than k = n/10 = 2,000 beyond the bound: the plain fraction
+    assert cfc_torch.tail_exceedance(many, len(r)) == pytest.approx(2100 / len(r))
+
+
+def test_tail_exceedance_fits_the_shape_of_a_pareto_tail():
+    # R = 0.6 + GPD(shape 0.2, scale 0.05) above the 90 % quantile: P(R >= 1) = 0.1 (1 + 0.2·8)^(-5) = 8.4e-4.
+    # An exponential tail would put it three times lower; the fitted shape finds it.
+    torch = pytest.importorskip("torch")
+    gen = torch.Generator().manual_seed(3)
+    truth = 0.1 * (1 + 0.2 * 0.4 / 0.05) ** (-1 / 0.2)
+    ratios = []
+    for _ in range(15):
+        U = torch.rand(3000, generator=gen, dtype=torch.float64)
+        y = 0.05 / 0.2 * ((U / 0.1) ** (-0.2) - 1)
+        R = torch.where(U < 0.1, 0.6 + y, 0.6 * U)
+        ratios.append(cfc_torch.tail_exceedance(sorted(R.tolist(), reverse=True)[:600], 3000) / truth)
+    assert 1 / 1.5 < sorted(ratios)[7] < 1.5, sorted(ratios)
 
 
 def test_tail_exceedance_counts_a_nan_ratio_as_beyond_the_bound():
@@ -141,7 +155,7 @@ def test_tail_exceedance_counts_a_nan_ratio_as_beyond_the_bound():
 
 
 def test_tail_exceedance_rejects_bad_input():
-    with pytest.raises(ValueError, match="at least 3"):
+    with pytest.raises(ValueError, match="at least 6"):
         cfc_torch.tail_exceedance([0.5, 0.4], 2)
     with pytest.raises(ValueError, match="at most n"):
         cfc_torch.tail_exceedance([0.5] * 5, 4)
@@ -156,7 +170,7 @@ def test_report_tail_and_worst_ratios(ex1):
     worst = sorted((max(a, b) for r in res for a, b in zip(r.peak_x.max(-1).values.tolist(),
                                                             r.peak_xi.max(-1).values.tolist())), reverse=True)
     assert rep.worst_ratios == pytest.approx(worst[:10], rel=1e-12)
-    assert rep.tail_probability == pytest.approx(cfc_torch.tail_exceedance(worst[:11], 200, k=10), rel=1e-12)
+    assert rep.tail_probability == pytest.approx(cfc_torch.tail_exceedance(worst[:21], 200, k=20), rel=1e-12)
     assert rep.tail_probability == pytest.approx(cfc_torch.tail_exceedance(worst, 200), rel=1e-12)
     small = verify(ex1, SAFE, dataclasses.replace(s, paths=50, batch=50))
     assert small.tail_probability is None  # too few paths to extrapolate

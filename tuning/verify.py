@@ -175,8 +175,9 @@ class VerificationReport:
         seeds, batch, t_final, dt, dtype, role: how the noise was drawn (reproducible).
         early_stopped, warnings, wall_s, engine (simulate's code path: "eager", "compiled", ...).
         tail_probability: cfc_torch.tail_exceedance of the per-path worst ratios (max over
-            channels of |x_i|/kc_i and |ξ_i|/kb_i): an extrapolated P(violation) that the tuner
-            uses to select candidates; not part of the claim. None with fewer than 100 paths.
+            channels of |x_i|/kc_i and |ξ_i|/kb_i; a generalised Pareto tail): an extrapolated
+            P(violation) that the tuner uses to select candidates; not part of the claim. None
+            with fewer than 100 paths.
         worst_ratios: the 10 largest per-path worst ratios, largest first.
         worst_ratio_cvar: the CVaR of the per-path worst ratios at settings.cvar_beta (else None).
         precision: "exact" (every path in `dtype`) or "screened" (float32 paths, float64 re-runs
