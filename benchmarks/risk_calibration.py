@@ -52,19 +52,22 @@ from tuning.screen import simulate_screened, worst_ratio  # noqa: E402
 from tuning.seeds import seed_for  # noqa: E402
 
 RUN_SEED = 40  # owns cfc_torch noise seeds [40e6, 41e6): no shipped run uses them
-RES = ROOT / "examples" / "results"
+#: The two base designs, pinned (tuned designs of example 1 in the paper's structure and with
+#: integral action) so that the ledgers stay valid when the shipped results change.
+DESIGNS = HERE / "data" / "risk_calibration_designs.json"
 
 
 def designs() -> dict[str, tuple[C.Scenario, C.Gains]]:
-    """name -> (scenario, gains): the paper's structure along c_1, and the integral-action variant."""
+    """name -> (scenario, gains): the paper's structure along c_1, and the integral-action variant (from DESIGNS)."""
     ex1 = C.presets.paper_example_1()
-    tuned = C.load_design((RES / "paper_example_1_tuned.json").read_text()).gains
+    pinned = json.loads(DESIGNS.read_text())
+    tuned = C.Design.from_dict(pinned["paper structure"]).gains
     out = {}
     for f in (0.8, 0.95, 1.05, 1.15, 1.25, 1.35):
         c = tuned.c.clone()
         c[0] *= f
         out[f"paper structure, c_1 x {f:g}"] = (ex1, dataclasses.replace(tuned, c=c))
-    integral = C.load_design((RES / "paper_example_1_integral_tuned.json").read_text())
+    integral = C.Design.from_dict(pinned["integral action"])
     sc_i = integral.scenario(ex1)
     for f in (1.3, 1.45):
         c = integral.gains.c.clone()
@@ -212,6 +215,8 @@ def report(ds, truth: dict[str, list[dict]], checks: dict[str, list[dict]],
     for name in ds:
         k = sum(r["k"] for r in truth[name])
         n = sum(r["n"] for r in truth[name])
+        if n == 0:  # no ground-truth batch in the ledgers yet
+            continue
         rate = k / n
         lo = 0.0 if k == 0 else _beta_ppf(0.025, k, n - k + 1)
         hi = _beta_ppf(0.975, k + 1, n - k)
@@ -286,12 +291,13 @@ def plot(rows: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 5.5))
-    markers = dict(zip(next(iter(rows.values()))["estimators"], "os^vx"))
+    names = list(dict.fromkeys(e for r in rows.values() for e in r["estimators"]))  # IS covers only some designs
+    markers = dict(zip(names, "os^vxd"))
     for e, mk in markers.items():
         xs, ys, lo, hi = [], [], [], []
         for r in rows.values():
             rate = r["truth"]["rate"]
-            if rate <= 0:
+            if rate <= 0 or e not in r["estimators"]:
                 continue
             vals = sorted(max(v, 1e-8) for v in r["estimators"][e]["estimates"])
             xs.append(rate)

@@ -55,19 +55,25 @@ def _kb_text(kb: dict | None, vec) -> str:
 
 
 def headline_table(shipped: dict) -> str:
-    """The README's headline block: the held-out comparison of the shipped run, and its gains."""
-    columns = [k for k in COLUMNS if k in shipped["comparison"]]
+    """The README's headline block: the held-out comparison of the shipped run, and its gains.
+
+    Columns: tuned, paper, random search and start where the run has them, then the references
+    (--reference NAME=FILE, e.g. a controller variant's shipped design) in the order given."""
+    comp = shipped["comparison"]
+    columns = [k for k in COLUMNS if k in comp] + [k for k in comp if k not in COLUMNS and k != "returned (start)"]
     reps = {k: shipped["comparison"][k]["verification"] for k in columns}
     first = reps["tuned"]
     level = first["level"]
     head = (f"| {first['paths']:,} held-out paths, {first['t_final']:g} s, dt = {first['dt']:g}, {first['dtype']} | "
             + " | ".join(_label(shipped, k) for k in columns) + " |")
     rows = [
-        ("rms_e / rms_e_late", lambda r: f"{r['metrics']['rms_e']:.3f} / {r['metrics']['rms_e_late']:.3f}"),
+        ("rms_e_late", lambda r: f"{r['metrics']['rms_e_late']:.3f}"),
+        ("mean e / sd e, late", lambda r: f"{r['metrics']['mean_e_late']:+.3f} / {r['metrics']['sd_e_late']:.3f}"),
         ("max \\|e\\|", lambda r: f"{r['metrics']['max_abs_e']:.2f}"),
         ("violating paths", lambda r: f"{r['violations']:,} / {r['paths']:,}"),
         (f"{100 * first['confidence']:g} % upper bound", lambda r: _bound(r["upper"])),
         (f"verified (bound ≤ {level:g})", lambda r: "yes" if r["verified"] else "no"),
+        ("P(a fresh re-run passes)", lambda r: f"{r['rerun_pass_probability']:.2f}"),
         ("rms u", lambda r: f"{r['metrics']['rms_u']:.1f}"),
     ]
     lines = [head, "|---|" + "---:|" * len(columns)]

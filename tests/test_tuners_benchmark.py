@@ -128,7 +128,9 @@ def test_tuner_budget_counts_the_frontier_checks(ex1, simulated):
     space = GainSpace(start=safe, n=3, tune="c")
     s = TunerSettings(iterations=1, paths=4, horizon=1.0, check_every=1, check_paths=8, lr=3.0, zeroth_order=(),
                       grad_clip=None, frontier_checks=2, patience=None, compile=False)
-    vs = VerificationSettings(t_final=1.0, batch=8, compile=False)
+    # exact precision: the budget counts a check at its nominal size, without the float64 re-runs
+    # of screened paths (the failing iterate's paths would be re-run)
+    vs = VerificationSettings(t_final=1.0, batch=8, compile=False, precision="exact")
     plan = TunerBudget.of(ex1, space, s, vs)
     run = run_tuner(ex1, space, settings=s, weights=CostWeights(), verification=vs)
     assert [c["source"].split(":")[0] for c in run.checks] == ["start", "iteration 1", "frontier check 1",

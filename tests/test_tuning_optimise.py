@@ -214,22 +214,27 @@ def test_risk_target_ratchets_to_the_best_passing_design():
     from tuning.checks import CheckEntry
     from tuning.gradient import RiskState
     from tuning.optimise import TunerState, _Loop
+    from tuning.records import IterationRecord
     from tuning.settings import RiskConstraint
 
     rc = RiskConstraint(allowance=0.05, target_step=0.1, penalty=3.0)
+    entry = CheckEntry(passed=True, violations=0, paths=10, score=0.1, rms_e_late=0.3, peak=0.6)
+
+    def record(i, cvar, check=None):
+        return IterationRecord(iteration=i, columns={"cvar": cvar}, check=check)
+
     state = TunerState(theta=torch.zeros(1), settings={}, weights={}, tune=[], barrier_onset=0.8,
                        risk=RiskState(target=0.6, multiplier=1.0, penalty=3.0),
-                       history=[{"cvar": 0.4, "check_passed": True}, {"cvar": 0.5}, {"cvar": 0.7}])
+                       history=[record(1, 0.4, entry), record(2, 0.5), record(3, 0.7)])
     loop = _Loop(None, None, TunerSettings(risk=rc), CostWeights(), VerificationSettings(), state, torch.zeros(1))
-    entry = CheckEntry(passed=True, violations=0, paths=10, score=0.1, rms_e_late=0.3, peak=0.6)
     loop.adapt_risk(entry, {"cvar": 0.6}, best_now=True)  # mean CVaR since the last check: 0.6
     assert state.risk == RiskState(target=pytest.approx(0.65), multiplier=pytest.approx(1.0), penalty=3.0)
-    state.history.append({"cvar": 0.6, "check_passed": True})
+    state.history.append(record(4, 0.6, entry))
     loop.adapt_risk(dataclasses.replace(entry, passed=False), {"cvar": 0.9}, best_now=False)
     # λ: 1 + 3 (0.9 - ρ̄ 0.65); ρ̄: min(0.65, 0.9 - 0.1); μ doubles
     assert state.risk.multiplier == pytest.approx(1.75) and state.risk.target == pytest.approx(0.65)
     assert state.risk.penalty == 6.0
-    state.history.append({"cvar": 0.9, "check_passed": False})
+    state.history.append(record(5, 0.9, dataclasses.replace(entry, passed=False)))
     loop.adapt_risk(dataclasses.replace(entry, passed=False), {"cvar": 0.7}, best_now=False)
     assert state.risk.target == pytest.approx(0.6)  # min(0.65, 0.7 - 0.1)
 
@@ -255,24 +260,24 @@ def test_frontier_bisection_between_the_passing_and_the_failed_iterate(ex1):
     res = tune(ex1, space, settings=s, verification=vs, checkpoint=lambda st: saved.append(st))
     st = res.state
     assert res.start_passed_check and not res.history[0]["check_passed"]
-    assert st.frontier["safe"] == "start" and st.frontier["unsafe"] == "iteration 1"
-    theta_p, theta_f = space.to_theta(), st.failed[0]["theta"]
-    assert torch.equal(st.frontier["theta_unsafe"], theta_f)
+    assert str(st.frontier.safe) == "start" and str(st.frontier.unsafe) == "iteration 1"
+    theta_p, theta_f = space.to_theta(), st.failed[0].theta
+    assert torch.equal(st.frontier.theta_unsafe, theta_f)
     lo, hi = 0.0, 1.0
     for rec in res.frontier:
         kappa = 0.5 * (lo + hi)
         assert rec["kappa"] == kappa
         assert rec["c_1"] == pytest.approx(space.describe(theta_p + kappa * (theta_f - theta_p))["c_1"], rel=1e-12)
         lo, hi = (kappa, hi) if rec["check_passed"] else (lo, kappa)
-    assert len(res.frontier) == 3 and (st.frontier["lo"], st.frontier["hi"]) == (lo, hi)
+    assert len(res.frontier) == 3 and (st.frontier.lo, st.frontier.hi) == (lo, hi)
     passing = [r for r in res.frontier if r["check_passed"]]
     assert any(not r["check_passed"] for r in res.frontier) or lo == 0.875
     if passing and min(r["check_score"] for r in passing) < st.start_check.score:
         best = min(passing, key=lambda r: r["check_score"])
-        assert res.source.startswith(f"frontier check {best['check']}: κ = {best['kappa']:g} from start")
+        assert str(res.source).startswith(f"frontier check {best['check']}: κ = {best['kappa']:g} from start")
         assert float(res.gains.c[0]) == pytest.approx(best["c_1"], rel=1e-12)
     else:
-        assert res.source == "start"
+        assert str(res.source) == "start"
     # resumed after the first frontier check: the same bisection and the same result
     first = next(d for d in saved if d["frontier"] is not None and d["frontier"].get("done") == 1)
     again = tune(ex1, space, settings=s, verification=vs, resume=first)
@@ -287,7 +292,7 @@ def test_no_frontier_bisection_without_a_bracket(ex1):
     s = _settings(iterations=1, horizon=0.5, check_every=1, check_paths=4, lr=1e-3, zeroth_order=(), frontier_checks=2)
     res = tune(ex1, space, settings=s, verification=VerificationSettings(t_final=0.5, batch=4))
     assert res.history[0]["check_passed"]
-    assert res.state.frontier == {"skipped": "no failed iterate tracks better than the best passing one"}
+    assert res.state.frontier.to_dict() == {"skipped": "no failed iterate tracks better than the best passing one"}
     assert res.frontier == []
     with pytest.raises(ValueError, match="frontier_checks = -1"):
         TunerSettings(frontier_checks=-1)

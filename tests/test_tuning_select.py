@@ -22,16 +22,16 @@ def _run(ex1, tuned, start, passed=True, source="iteration 5", refs=None):
 def test_the_start_replaces_tuned_gains_that_fail(ex1):
     out = _run(ex1, HOT, SAFE)
     assert not out.table["tuned"].verified and out.table["start"].verified
-    assert out.gains is SAFE and out.source.startswith("start (fallback: tuned gains failed")
+    assert out.gains is SAFE and str(out.source).startswith("start (fallback: tuned gains failed")
     assert out.report.verified and out.report.confidence_effective == pytest.approx(0.95)  # no Bonferroni
 
 
 def test_verified_tuned_gains_are_returned_unless_the_start_tracks_better(ex1):
     better = _run(ex1, BRISK, SAFE)
-    assert better.gains is BRISK and better.report.verified and better.source == "iteration 5"
+    assert better.gains is BRISK and better.report.verified and str(better.source) == "iteration 5"
     worse = _run(ex1, SLOW, SAFE)
     assert worse.table["tuned"].verified
-    assert worse.gains is SAFE and "scored worse" in worse.source
+    assert worse.gains is SAFE and "scored worse" in str(worse.source)
 
 
 def test_no_claim_for_the_tuned_gains_when_the_start_does_not_verify(ex1):
@@ -46,7 +46,7 @@ def test_without_a_passing_start_the_tuned_gains_are_the_one_claim(ex1):
     assert out.gains is HOT and not out.report.verified
     assert set(out.table) == {"tuned", "paper", "start"}
     one = _run(ex1, SAFE, SAFE, source="start")
-    assert one.gains is SAFE and one.report.verified and one.source == "start"
+    assert one.gains is SAFE and one.report.verified and str(one.source) == "start"
 
 
 def test_fixed_sequence_keeps_the_family_wise_error_at_the_level():

@@ -47,6 +47,7 @@ from .checks import CheckEntry, better, check_entries
 from .optimise import TuneResult, tune
 from .settings import TunerSettings, minibatch_horizon
 from .params import GainSpace
+from .records import Source
 from .seeds import seed_for
 from .verify import VerificationSettings, check_feasible
 
@@ -125,7 +126,9 @@ class TunerBudget:
         minibatch: one iteration's minibatch forward (paths x minibatch steps); its adjoint
             backward is not counted.
         probes: one iteration's central-difference probes (2 x entries in zeroth_order x paths x steps).
-        check: one candidate on the check batch (check_paths x check steps).
+        check: one candidate on the check batch (check_paths x check steps), at its nominal
+            size: the float64 re-runs of screened paths (VerificationSettings.precision
+            "screened") are not counted, as the float32 pass stands for the check.
         check_every: the tuner's check period (0: only the start and the last iterate).
         frontier: the frontier-bisection checks after the loop (settings.frontier_checks; the
             tuner skips them when there is no bracket, and then spends less).
@@ -180,11 +183,10 @@ class TunerBudget:
         records = [(self.iteration, r) for r in result.history] + [(0, r) for r in result.frontier]  # no minibatch
         for minibatch, record in records:
             spent += minibatch
-            if "check_passed" in record:
+            if record.check is not None:
                 spent += self.check
-                entry = CheckEntry.from_record(record)
-                if better(entry, best):
-                    best = entry
+                if better(record.check, best):
+                    best = record.check
                 points.append((spent, _score(best)))
         return spent, points
 
@@ -551,11 +553,11 @@ def run_tuner(scenario: Scenario, space: GainSpace, *, settings: TunerSettings, 
     state = result.state
     theta = state.best.theta if state.best is not None else state.theta
     checks = [{**state.start_check.to_dict(), "source": "start"}] + [
-        {**CheckEntry.from_record(r).to_dict(), "source": f"iteration {r['iteration']}"}
-        for r in result.history if "check_passed" in r] + [
-        {**CheckEntry.from_record(r).to_dict(), "source": r["source"]} for r in result.frontier]
+        {**r.check.to_dict(), "source": str(Source.of_iteration(r.iteration))}
+        for r in result.history if r.check is not None] + [
+        {**r.check.to_dict(), "source": str(r.source)} for r in result.frontier]
     return MethodRun(method="gradient", seed=settings.seed, gains=result.gains, theta=theta.detach().clone(),
-                     passed_check=result.passed_check, source=result.source, spent=spent,
+                     passed_check=result.passed_check, source=str(result.source), spent=spent,
                      budget=planned if budget is None else budget, wall_s=wall, curve=curve, checks=checks,
                      generations=state.iteration, evaluations=state.iteration)
 

@@ -85,10 +85,9 @@ class CheckEntry:
 def report_score(report: VerificationReport, weights: CostWeights) -> float:
     """The performance cost (tuning.cost.performance) from a report's metrics."""
     m = report.metrics
-    if m["rms_e_late"] is None:  # every path failed
+    if m.rms_e_late is None:  # every path failed
         return math.inf
-    return weights.tracking_late * m["rms_e_late"] ** 2 + weights.tracking * m["rms_e"] ** 2 + weights.effort * m[
-        "rms_u"] ** 2
+    return weights.tracking_late * m.rms_e_late**2 + weights.tracking * m.rms_e**2 + weights.effort * m.rms_u**2
 
 
 def check_candidates(scenario: Scenario, candidates: list[Gains], *, settings: TunerSettings,

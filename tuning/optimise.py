@@ -18,7 +18,8 @@ Lagrangian's multiplier, and the checks set its target ρ̄: the minibatch CVaR 
 passing design plus an allowance, lowered by a failed check (tuning.settings.RiskConstraint).
 
 The loop state (`TunerState`: θ, optimiser state, iteration, history, best, adaptation) is
-handed to a checkpoint callback after every iteration as a plain dict (`TunerState.to_dict`);
+handed to a checkpoint callback after every iteration as a plain dict (`TunerState.to_dict`, the
+typed records of `tuning.records` in their dict forms);
 `tune(..., resume=state)` continues it and gives the same result as an uninterrupted run,
 because every random number is derived from the seed and the iteration index, and the
 learning rate is a function of the iteration.
@@ -30,7 +31,7 @@ import copy
 import math
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -38,6 +39,7 @@ import torch
 
 from cfc_torch import Gains, Scenario
 
+from . import eta
 from .checks import (
     CheckEntry,
     better,
@@ -50,6 +52,18 @@ from .checks import (
 from .cost import CostWeights
 from .gradient import Minibatch, RiskState, minibatch_gradient
 from .params import GainSpace
+from .records import (
+    FailedIterate,
+    FrontierBracket,
+    FrontierCheck,
+    FrontierSkipped,
+    IterationRecord,
+    PhaseNote,
+    Source,
+    Stopped,
+    StopReason,
+    frontier_from_dict,
+)
 from .seeds import seed_for
 from .select import FinalOutcome, select_and_verify
 from .settings import RiskConstraint, TunerSettings, learning_rate, minibatch_horizon
@@ -99,15 +113,17 @@ class BestIterate:
 
     theta: torch.Tensor
     iteration: int
-    source: str
+    source: Source
     entry: CheckEntry
 
     def to_dict(self) -> dict[str, Any]:
-        return {"theta": self.theta, "iteration": self.iteration, "source": self.source, "entry": self.entry.to_dict()}
+        return {"theta": self.theta, "iteration": self.iteration, "source": str(self.source),
+                "entry": self.entry.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BestIterate:
-        return cls(theta=d["theta"], iteration=d["iteration"], source=d["source"], entry=CheckEntry.from_dict(d["entry"]))
+        return cls(theta=d["theta"], iteration=d["iteration"], source=Source.parse(d["source"]),
+                   entry=CheckEntry.from_dict(d["entry"]))
 
 
 @dataclass
@@ -116,15 +132,16 @@ class TunerState:
 
     Attributes:
         theta: the current θ (dim,) float64.   optimizer: the optimiser's state_dict (None before the first step).
-        iteration: completed iterations.   history: one record (flat dict) per iteration.
+        iteration: completed iterations.   history: one IterationRecord per iteration.
         best: the best checked candidate (None before any check).   start_check: the start's check.
         barrier_onset, penalty_scale: the margin-penalty objective's q0 and weight factor.
         risk: the risk constraint's target, multiplier and penalty (None without a constraint).
         lr_scale: times the scheduled learning rate (backtracking shrinks it).
         ema, ema_best, stale: early stopping on the smoothed loss.   stopped: why the loop ended.
-        failed: the failed checked iterates, {"iteration", "theta", "entry"} each (the frontier's far end).
-        frontier: the bisection's bracket after the loop (`_Loop.frontier_bracket`; None before it).
-        frontier_log: one record per frontier check.
+        failed: the failed checked iterates (the frontier's far end).
+        frontier: the bisection's bracket after the loop, or why there is none
+            (`_Loop.frontier_bracket`; None before it).
+        frontier_log: one FrontierCheck per frontier check.
         settings, weights, tune: what the state was made with (a resume must match).
         wall_s: seconds spent so far, across resumes.
     """
@@ -137,7 +154,7 @@ class TunerState:
     risk: RiskState | None = None
     optimizer: dict[str, Any] | None = None
     iteration: int = 0
-    history: list[dict[str, Any]] = field(default_factory=list)
+    history: list[IterationRecord] = field(default_factory=list)
     best: BestIterate | None = None
     start_check: CheckEntry | None = None
     penalty_scale: float = 1.0
@@ -145,10 +162,10 @@ class TunerState:
     ema: float | None = None
     ema_best: float | None = None
     stale: int = 0
-    stopped: str | None = None
-    failed: list[dict[str, Any]] = field(default_factory=list)
-    frontier: dict[str, Any] | None = None
-    frontier_log: list[dict[str, Any]] = field(default_factory=list)
+    stopped: Stopped | None = None
+    failed: list[FailedIterate] = field(default_factory=list)
+    frontier: FrontierBracket | FrontierSkipped | None = None
+    frontier_log: list[FrontierCheck] = field(default_factory=list)
     wall_s: float = 0.0
 
     @classmethod
@@ -159,7 +176,13 @@ class TunerState:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (tensors, numbers, strings, lists, dicts): a weights_only checkpoint loads it."""
-        d = {k: copy.deepcopy(v) for k, v in self.__dict__.items() if k not in ("best", "start_check", "risk", "theta")}
+        typed = ("best", "start_check", "risk", "theta", "history", "stopped", "failed", "frontier", "frontier_log")
+        d = {k: copy.deepcopy(v) for k, v in self.__dict__.items() if k not in typed}
+        d.update(history=[r.to_dict() for r in self.history],
+                 stopped=None if self.stopped is None else str(self.stopped),
+                 failed=[f.to_dict() for f in self.failed],
+                 frontier=None if self.frontier is None else self.frontier.to_dict(),
+                 frontier_log=[r.to_dict() for r in self.frontier_log])
         d.update(format=STATE_FORMAT, theta=self.theta.detach().clone(),
                  best=None if self.best is None else self.best.to_dict(),
                  start_check=None if self.start_check is None else self.start_check.to_dict(),
@@ -174,6 +197,11 @@ class TunerState:
         kw["best"] = None if d["best"] is None else BestIterate.from_dict(d["best"])
         kw["start_check"] = None if d["start_check"] is None else CheckEntry.from_dict(d["start_check"])
         kw["risk"] = None if d["risk"] is None else RiskState(**d["risk"])
+        kw["history"] = [IterationRecord.from_dict(r) for r in d["history"]]
+        kw["stopped"] = None if d["stopped"] is None else Stopped.parse(d["stopped"])
+        kw["failed"] = [FailedIterate.from_dict(f) for f in d["failed"]]
+        kw["frontier"] = frontier_from_dict(d["frontier"])
+        kw["frontier_log"] = [FrontierCheck.from_dict(r) for r in d["frontier_log"]]
         return cls(**kw)
 
     def require_match(self, space: GainSpace, settings: TunerSettings, weights: CostWeights) -> None:
@@ -194,23 +222,23 @@ class TuneResult:
     Attributes:
         gains: the selected candidate (the best passing check, else the least risky checked
             one); not yet verified on held-out noise.
-        source: where it came from ("start", "iteration 17", ...).
+        source: where it came from (the start, an iteration, a frontier check).
         passed_check: whether it passed its check.
         start_passed_check: whether the start gains passed the check.
-        history: one dict per iteration.
-        frontier: one dict per frontier check (TunerSettings.frontier_checks).
+        history: one IterationRecord per iteration.
+        frontier: one FrontierCheck per frontier check (TunerSettings.frontier_checks).
         state: the loop state at the end.
         stopped: why the loop ended.
     """
 
     gains: Gains
-    source: str
+    source: Source
     passed_check: bool
     start_passed_check: bool
-    history: list[dict[str, Any]]
+    history: list[IterationRecord]
     state: TunerState
-    stopped: str
-    frontier: list[dict[str, Any]] = field(default_factory=list)
+    stopped: Stopped
+    frontier: list[FrontierCheck] = field(default_factory=list)
 
 
 def _make_optimizer(settings: TunerSettings, theta: torch.Tensor,
@@ -234,13 +262,56 @@ class _Loop:
     state: TunerState
     theta: torch.Tensor
     opt: torch.optim.Optimizer | None = None
+    notes: Callable[[PhaseNote], None] | None = None
 
     # ------------------------------------------------------------------ pieces of the algorithm
-    def check(self, theta: torch.Tensor) -> CheckEntry:
-        return check_entries(self.scenario, [self.space.to_gains(theta.detach())], settings=self.settings,
-                             weights=self.weights, verification=self.verification)[0]
+    def check(self, theta: torch.Tensor, doing: str = "checking the iterate", inner: bool = True) -> CheckEntry:
+        """θ's check, announced (PhaseNote "check") and timed (tuning.eta)."""
+        model, key, t_final = self.check_model()
+        first = eta.compiles(self.settings.compile or self.verification.compile, key)
+        self.note(PhaseNote(phase="check", doing=f"{doing} on {self.settings.check_paths} paths of {t_final:g} s",
+                            expect_s=eta.expect("forward", model), compiling=first, inner=inner))
+        t0 = time.perf_counter()
+        entry = check_entries(self.scenario, [self.space.to_gains(theta.detach())], settings=self.settings,
+                              weights=self.weights, verification=self.verification)[0]
+        if not first:
+            eta.measured("forward", model, time.perf_counter() - t0)
+        return entry
 
-    def keep_if_better(self, entry: CheckEntry, iteration: int, source: str, theta: torch.Tensor | None = None) -> bool:
+    def check_model(self) -> tuple[float, tuple[Any, ...], float]:
+        """(the model seconds of one check, its compiled shape, its horizon)."""
+        s, v = self.settings, self.verification
+        t_final = self.scenario.t_final if v.t_final is None else v.t_final
+        steps = round(t_final / (self.scenario.dt if v.dt is None else v.dt))
+        batch = min(s.check_paths, v.batch)
+        dtype = "float32" if v.screened or v.dtype == "float32" else "float64"
+        model = eta.model_seconds(batch, steps, compiled=s.compile or v.compile, dtype=dtype,
+                                  forwards=math.ceil(s.check_paths / batch))
+        return model, ("check", 1, batch, dtype, steps), t_final
+
+    def step_model(self) -> tuple[float, bool]:
+        """(the model seconds of one minibatch gradient, whether its first call compiles)."""
+        s = self.settings
+        horizon, dt = minibatch_horizon(self.scenario, s)
+        steps = round(horizon / dt)
+        probes = 2 * sum(sl.stop - sl.start for name, sl in self.space.layout() if name in s.zeroth_order)
+        model = eta.model_seconds(s.paths, steps, compiled=s.compile, dtype=s.dtype,
+                                  forwards=eta.GRADIENT_FACTOR + probes)
+        return model, eta.compiles(s.compile, ("gradient", s.paths, s.dtype, steps))
+
+    def expect_loop(self, step_s: float) -> float:
+        """The expected seconds of the iterations left, their checks included."""
+        s, st = self.settings, self.state
+        left = range(st.iteration, s.iterations)
+        checks = sum(1 for it in left if (s.check_every and (it + 1) % s.check_every == 0) or it + 1 == s.iterations)
+        check_s = self.check_seconds()
+        return len(left) * step_s + checks * check_s
+
+    def check_seconds(self) -> float:
+        return eta.expect("forward", self.check_model()[0])
+
+    def keep_if_better(self, entry: CheckEntry, iteration: int, source: Source,
+                       theta: torch.Tensor | None = None) -> bool:
         """Keep θ (default: the current one) as the best if its check is better; True if it was kept."""
         best = self.state.best
         if not better(entry, None if best is None else best.entry):
@@ -251,37 +322,39 @@ class _Loop:
 
     def remember_failed(self, entry: CheckEntry, iteration: int) -> None:
         if not entry.passed:
-            self.state.failed.append({"iteration": iteration, "theta": self.theta.detach().clone(),
-                                      "entry": entry.to_dict()})
+            self.state.failed.append(FailedIterate(iteration=iteration, theta=self.theta.detach().clone(), check=entry))
 
     # ------------------------------------------------------------------ frontier bisection
-    def frontier_bracket(self) -> dict[str, Any]:
+    def frontier_bracket(self) -> FrontierBracket | FrontierSkipped:
         """The segment from the best passing iterate to the failed one that tracks best (lowest
-        check score below the passing one's); {"skipped": why} when there is none."""
+        check score below the passing one's), or why there is none."""
         best = self.state.best
         if best is None or not best.entry.passed:
-            return {"skipped": "no iterate passed its check"}
-        far = [(CheckEntry.from_dict(f["entry"]).score, i) for i, f in enumerate(self.state.failed)]
-        far = [(score, i) for score, i in far if score < best.entry.score]
+            return FrontierSkipped("no iterate passed its check")
+        far = [(f.check.score, i) for i, f in enumerate(self.state.failed) if f.check.score < best.entry.score]
         if not far:
-            return {"skipped": "no failed iterate tracks better than the best passing one"}
+            return FrontierSkipped("no failed iterate tracks better than the best passing one")
         f = self.state.failed[min(far)[1]]
-        return {"theta_safe": best.theta.clone(), "theta_unsafe": f["theta"].clone(), "safe": best.source,
-                "unsafe": f"iteration {f['iteration']}", "lo": 0.0, "hi": 1.0, "done": 0}
+        return FrontierBracket(theta_safe=best.theta.clone(), theta_unsafe=f.theta.clone(), safe=best.source,
+                               unsafe=Source.of_iteration(f.iteration))
 
     def frontier_step(self) -> None:
         """Check the bracket's midpoint θ_p + κ(θ_f − θ_p); a pass moves the safe end there (and
         keeps it if better), a failure the unsafe end."""
         st, b = self.state, self.state.frontier
-        kappa = 0.5 * (b["lo"] + b["hi"])
-        theta = b["theta_safe"] + kappa * (b["theta_unsafe"] - b["theta_safe"])
-        entry = self.check(theta)
-        b["done"] += 1
-        source = f"frontier check {b['done']}: κ = {kappa:g} from {b['safe']} towards {b['unsafe']}"
+        kappa = b.midpoint
+        theta = b.theta_safe + kappa * (b.theta_unsafe - b.theta_safe)
+        entry = self.check(theta, f"frontier check {b.done + 1} of {self.settings.frontier_checks}: κ = {kappa:g}")
+        done = b.done + 1
+        source = Source.frontier(done, kappa, b.safe, b.unsafe)
         kept = self.keep_if_better(entry, st.iteration, source, theta=theta)  # a failed check never beats the passing end
-        b["lo" if entry.passed else "hi"] = kappa
-        st.frontier_log.append({"check": b["done"], "kappa": kappa, "from": b["safe"], "towards": b["unsafe"],
-                                "source": source, "kept": kept, **entry.record(), **self.space.describe(theta)})
+        st.frontier = replace(b, done=done, **{"lo" if entry.passed else "hi": kappa})
+        st.frontier_log.append(FrontierCheck(number=done, kappa=kappa, safe=str(b.safe), unsafe=str(b.unsafe),
+                                             source=source, kept=kept, check=entry, gains=self.space.describe(theta)))
+
+    def note(self, note: PhaseNote) -> None:
+        if self.notes is not None:
+            self.notes(note)
 
     def iteration_weights(self) -> CostWeights:
         st, w = self.state, self.weights
@@ -289,7 +362,7 @@ class _Loop:
                        peak=w.peak * st.penalty_scale)
 
     def gradient_step(self, it: int) -> dict[str, Any]:
-        """One minibatch gradient and optimiser step; returns the iteration's record."""
+        """One minibatch gradient and optimiser step; returns the step's columns (IterationRecord.columns)."""
         s, st = self.settings, self.state
         horizon, dt = minibatch_horizon(self.scenario, s)
         steps = round(horizon / dt)
@@ -306,7 +379,7 @@ class _Loop:
         mg = minibatch_gradient(self.scenario, self.space, self.theta, batch, weights=w_it, fd_index=fd_index,
                                 fd_step=s.fd_step, risk=s.risk, risk_state=st.risk)
         finite = bool(torch.isfinite(mg.grad).all())
-        if not finite and not any(r.get("step_skipped") for r in st.history):
+        if not finite and not any(r.columns.get("step_skipped") for r in st.history):
             bad = [name for name, sl in self.space.layout() if not bool(torch.isfinite(mg.grad[sl]).all())]
             warnings.warn(f"iteration {it + 1}: the minibatch gradient of {', '.join(bad)} is not finite, so the step "
                           "is skipped (and every such step after it: see step_skipped in the history). When no step "
@@ -320,8 +393,8 @@ class _Loop:
             if s.grad_clip is not None:
                 torch.nn.utils.clip_grad_value_([self.theta], s.grad_clip)
             self.opt.step()
-        record: dict[str, Any] = {"iteration": it + 1, "noise_seed": batch.seed, "lr": lr,
-                                  "barrier_onset": w_it.barrier_onset, "penalty_scale": st.penalty_scale}
+        record: dict[str, Any] = {"noise_seed": batch.seed, "lr": lr, "barrier_onset": w_it.barrier_onset,
+                                  "penalty_scale": st.penalty_scale}
         if st.risk is not None:
             record.update(risk_target=st.risk.target, risk_multiplier=st.risk.multiplier,
                           risk_penalty=st.risk.penalty)
@@ -331,16 +404,16 @@ class _Loop:
         record.update(self.space.describe(self.theta))
         return record
 
-    def recent_cvar(self, record: dict[str, Any]) -> float:
-        """Mean minibatch CVaR_β(ρ) since the previous check (this iteration's included)."""
+    def recent_cvar(self, record: Mapping[str, Any]) -> float:
+        """Mean minibatch CVaR_β(ρ) since the previous check (this iteration's step columns included)."""
         vals = [record["cvar"]]
         for r in reversed(self.state.history):
-            if "check_passed" in r:
+            if r.check is not None:
                 break
-            vals.append(r["cvar"])
+            vals.append(r.columns["cvar"])
         return sum(vals) / len(vals)
 
-    def adapt_risk(self, entry: CheckEntry, record: dict[str, Any], best_now: bool) -> None:
+    def adapt_risk(self, entry: CheckEntry, record: Mapping[str, Any], best_now: bool) -> None:
         """The risk constraint's outer step (RiskConstraint): multiplier, then the ratchet of ρ̄."""
         rc, r = self.settings.risk, self.state.risk
         cvar = self.recent_cvar(record)
@@ -353,13 +426,14 @@ class _Loop:
             penalty = min(rc.penalty * rc.penalty_cap, penalty * rc.penalty_growth)
         self.state.risk = RiskState(target=target, multiplier=lam, penalty=penalty)
 
-    def adapt_after_check(self, entry: CheckEntry, record: dict[str, Any], best_now: bool) -> None:
-        """Move the safety terms after a check; on a failed one, tighten and maybe backtrack."""
+    def adapt_after_check(self, entry: CheckEntry, record: Mapping[str, Any], best_now: bool) -> int | None:
+        """Move the safety terms after a check; on a failed one, tighten and maybe backtrack.
+        Returns the iteration it went back to (None: it did not)."""
         s, st = self.settings, self.state
         if st.risk is not None:
             self.adapt_risk(entry, record, best_now)
         if entry.passed:
-            return
+            return None
         st.barrier_onset = max(s.margin_floor, st.barrier_onset - s.margin_step)
         st.penalty_scale = min(s.penalty_cap, st.penalty_scale * s.penalty_growth)
         best = st.best
@@ -368,24 +442,27 @@ class _Loop:
                 self.theta.copy_(best.theta)
             self.opt = _make_optimizer(s, self.theta)
             st.lr_scale *= s.backtrack
-            record["backtracked_to"] = best.iteration
+            return best.iteration
+        return None
 
-    def track_progress(self, record: dict[str, Any]) -> None:
-        """Append the record; early stopping on the smoothed loss (EMA, weight 0.2)."""
+    def track_progress(self, record: IterationRecord) -> IterationRecord:
+        """Append the record with the best candidate so far; early stopping on the smoothed loss (EMA, weight 0.2)."""
         s, st = self.settings, self.state
         best = st.best
-        record["best_verified_score"] = best.entry.score if best is not None and best.entry.passed else None
-        record["best_iteration"] = best.iteration if best is not None else None
-        c = record["cost"]
+        passing = best is not None and best.entry.passed
+        record = replace(record, best_passing_score=best.entry.score if passing else None,
+                         best_iteration=best.iteration if best is not None else None)
+        c = record.cost
         st.ema = c if st.ema is None else 0.8 * st.ema + 0.2 * c
         if st.ema_best is None or st.ema < st.ema_best * (1 - 1e-3):
             st.ema_best, st.stale = st.ema, 0
         else:
             st.stale += 1
         st.history.append(record)
-        st.iteration = record["iteration"]
+        st.iteration = record.iteration
         if s.patience is not None and st.stale >= s.patience:
-            st.stopped = f"early stop: no improvement of the smoothed cost for {s.patience} iterations"
+            st.stopped = Stopped(StopReason.EARLY_STOP, s.patience)
+        return record
 
     def snapshot(self) -> dict[str, Any]:
         self.state.theta = self.theta.detach().clone()
@@ -402,8 +479,9 @@ def tune(
     verification: VerificationSettings = VerificationSettings(),
     resume: dict[str, Any] | None = None,
     checkpoint: Callable[[dict[str, Any]], None] | None = None,
-    callback: Callable[[dict[str, Any], TunerState], None] | None = None,
+    callback: Callable[[IterationRecord, TunerState], None] | None = None,
     start_check: CheckEntry | None = None,
+    notes: Callable[[PhaseNote], None] | None = None,
 ) -> TuneResult:
     """Tune the gains of `space` on `scenario` (the algorithm in the module docstring).
 
@@ -419,6 +497,9 @@ def tune(
             raise KeyboardInterrupt.
         start_check: the start's check if it was already checked on this run's check batch
             (e.g. by `choose_start`); otherwise the start is checked first.
+        notes: called with a `tuning.records.PhaseNote` before each phase (the start's check, the
+            loop, the frontier bisection) and before each step within one (a minibatch gradient,
+            a check), with what it does and how long it expects to take (tuning.eta).
 
     Returns:
         TuneResult. Raises TuningInterrupted on KeyboardInterrupt (state as of the last completed
@@ -434,7 +515,7 @@ def tune(
         state = TunerState.from_dict(resume)
         state.require_match(space, s, weights)
     loop = _Loop(scenario, space, s, weights, verification, state,
-                 theta=state.theta.detach().clone().requires_grad_(True))
+                 theta=state.theta.detach().clone().requires_grad_(True), notes=notes)
     t_start = time.perf_counter() - state.wall_s
 
     def save() -> None:
@@ -445,43 +526,67 @@ def tune(
     try:
         loop.opt = _make_optimizer(s, loop.theta, state.optimizer)  # imports torch._dynamo: inside the handler
         if state.start_check is None:
-            state.start_check = start_check if start_check is not None else loop.check(loop.theta)
+            state.start_check = start_check if start_check is not None else loop.check(
+                loop.theta, "checking the start", inner=False)
             if state.start_check.passed:
-                loop.keep_if_better(state.start_check, 0, "start")
+                loop.keep_if_better(state.start_check, 0, Source.start())
             save()
+        step_model, compiling = loop.step_model()
+        if state.iteration < s.iterations and state.stopped is None:
+            left = s.iterations - state.iteration
+            loop.note(PhaseNote(
+                phase="tune", doing=f"{left} iteration{'s' if left != 1 else ''} of {s.paths} paths x "
+                f"{horizon:g} s (iterations {state.iteration + 1}-{s.iterations}), a check of {s.check_paths} paths "
+                + (("every iteration" if s.check_every == 1 else f"every {s.check_every} iterations and after the last")
+                   if s.check_every else "after the last"),
+                expect_s=loop.expect_loop(eta.expect("gradient", step_model)), compiling=compiling))
         while state.iteration < s.iterations and state.stopped is None:
             t_it = time.perf_counter()
             it = state.iteration
-            record = loop.gradient_step(it)
+            loop.note(PhaseNote(phase="tune", doing=f"iteration {it + 1} of {s.iterations}: minibatch gradient",
+                                expect_s=eta.expect("gradient", step_model), compiling=compiling, inner=True))
+            columns = loop.gradient_step(it)
+            if not compiling:
+                eta.measured("gradient", step_model, time.perf_counter() - t_it)
+            compiling = False
+            entry, back = None, None
             if (s.check_every and (it + 1) % s.check_every == 0) or it + 1 == s.iterations:
-                entry = loop.check(loop.theta)
-                record.update(entry.record())
-                kept = loop.keep_if_better(entry, it + 1, f"iteration {it + 1}")
+                entry = loop.check(loop.theta, f"iteration {it + 1} of {s.iterations}: checking the iterate")
+                kept = loop.keep_if_better(entry, it + 1, Source.of_iteration(it + 1))
                 loop.remember_failed(entry, it + 1)
-                loop.adapt_after_check(entry, record, best_now=kept)
-            record["wall_s"] = time.perf_counter() - t_it
-            loop.track_progress(record)
+                back = loop.adapt_after_check(entry, columns, best_now=kept)
+            record = loop.track_progress(IterationRecord(iteration=it + 1, columns=columns, check=entry,
+                                                         backtracked_to=back, wall_s=time.perf_counter() - t_it))
             save()
             if callback is not None:
                 callback(record, state)
         if state.stopped is None:
-            state.stopped = f"completed {s.iterations} iterations"
-        if state.iteration and "check_passed" not in state.history[-1]:  # stopped early between checks
-            entry = loop.check(loop.theta)
-            state.history[-1].update(entry.record())
-            loop.keep_if_better(entry, state.iteration, f"iteration {state.iteration}")
+            state.stopped = Stopped(StopReason.COMPLETED, s.iterations)
+        if state.iteration and state.history[-1].check is None:  # stopped early between checks
+            entry = loop.check(loop.theta, f"iteration {state.iteration} (stopped early): checking the last iterate",
+                               inner=False)
+            state.history[-1] = replace(state.history[-1], check=entry, check_after_loop=True)
+            loop.keep_if_better(entry, state.iteration, Source.of_iteration(state.iteration))
             loop.remember_failed(entry, state.iteration)
         save()
         if s.frontier_checks and state.frontier is None:
             state.frontier = loop.frontier_bracket()
+            if isinstance(state.frontier, FrontierSkipped):
+                loop.note(PhaseNote(phase="frontier", doing=f"no bisection: {state.frontier.reason}", expect_s=0.0))
             save()
-        while state.frontier is not None and "skipped" not in state.frontier and state.frontier["done"] < s.frontier_checks:
+        if isinstance(state.frontier, FrontierBracket) and state.frontier.done < s.frontier_checks:
+            left = s.frontier_checks - state.frontier.done
+            loop.note(PhaseNote(phase="frontier", doing=f"bisecting from {state.frontier.safe} towards "
+                                f"{state.frontier.unsafe}: {left} check{'s' if left != 1 else ''} of {s.check_paths} "
+                                "paths", expect_s=left * loop.check_seconds()))
+        while isinstance(state.frontier, FrontierBracket) and state.frontier.done < s.frontier_checks:
             loop.frontier_step()
             save()
     except KeyboardInterrupt:
         raise TuningInterrupted(state.iteration, None) from None
 
-    best = state.best or BestIterate(theta=space.to_theta(), iteration=0, source="start", entry=state.start_check)
+    best = state.best or BestIterate(theta=space.to_theta(), iteration=0, source=Source.start(),
+                                     entry=state.start_check)
     loop.snapshot()
     return TuneResult(gains=space.to_gains(best.theta.detach()), source=best.source, passed_check=best.entry.passed,
                       start_passed_check=state.start_check.passed, history=state.history, state=state,

@@ -17,6 +17,8 @@ import torch
 import cfc_torch
 from cfc_torch import Design, Gains, Scenario
 
+from .records import IterationRecord
+from .trajectories import TRANSIENT_PATHS, RecordedRun, record_designs, transient
 from .verify import as_designs, structure_groups
 
 __all__ = ["plot_comparison_errors", "plot_history", "plot_paper_figures", "plot_sensitivity", "plot_trajectories",
@@ -43,98 +45,195 @@ def simulate_designs(scenario: Scenario, candidates: Sequence[Gains | Design], *
     return first, torch.stack([xs[i] for i in range(len(designs))], dim=1)
 
 
+#: Line styles of the designs' medians (with their colours), so that overlapping curves stay apart.
+_STYLES = ("-", "--", "-.", ":")
+
+
 def plot_trajectories(
     scenario: Scenario,
-    gains: Mapping[str, Gains | Design],
+    gains: Mapping[str, Gains | Design] | None,
     path: str | os.PathLike,
     *,
     t_final: float | None = None,
     dt: float | None = None,
-    paths: int = 3,
+    paths: int = TRANSIENT_PATHS,
     seed: int = 0,
     record_every: int = 10,
+    compile: bool = False,
+    recorded: RecordedRun | None = None,
+    returned: str | None = None,
 ) -> None:
-    """x_i(t) of each gain set (same noise) between the time-varying bounds ±kc_i(t), and e = x_1 - x_d, to a PNG.
+    """The designs on the same noise against their bounds, to a PNG.
 
-    Recorded rows where |x_i| >= kc_i(t) (a constraint violation) are marked with a red x; the
-    reference x_d is drawn on the x_1 panel.
+    Left: each state x_i(t) against ±kc_i(t), the tracking error e = x_1 - x_d and the control
+    u(t); right: each filter error ξ_i(t) against the design's ±kb_i(t) (its own bounds where it
+    has them, drawn in its colour; the scenario's in black), v(t) with the dead zone's thresholds
+    c_l, c_r, and the median |e| with its late level and the 2 % settling band (the transient of
+    the reports, tuning.trajectories). Every signal is drawn as its median and 5-95 % band over
+    the paths, each design in its own colour and line style; recorded rows where some path has
+    |x_i| >= kc_i are marked with a red x. The states are the model's, without units ("[-]").
 
     Args:
-        gains: {label: gains}, e.g. {"paper": ..., "tuned": ...}.
-        paths: paths drawn per gain set (thin lines; the same noise for every set).
+        gains: {label: gains or design}, e.g. {"paper": ..., "tuned": ...}; None with `recorded`.
+        paths: paths per design (the same noise for every design).
         seed: noise seed (use a held-out one, tuning.seeds.seed_for(s, "verify", j)).
         record_every: plot every m-th step.
+        compile: simulate's fused path (for long horizons; the first call of a shape compiles).
+        recorded: a run of `tuning.trajectories.record_designs` to draw instead of simulating.
+        returned: the label of the returned design, marked in the legend.
     """
-    import matplotlib
+    import warnings
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import numpy as np
 
-    names = list(gains)
-    res, x = simulate_designs(scenario, [gains[k] for k in names], t_final=t_final, dt=dt, n_paths=paths, seed=seed,
-                              record_every=record_every)
-    t = res.t.to(torch.float64)
-    kc = scenario.kc.value(t).numpy()  # (T', n): the constraint bounds at the recorded times
-    x = x.numpy()  # (T', P, M, n)
-    xd = res.w[:, 0, :, 0].to(torch.float64).numpy()
-    t = t.numpy()
-    n = scenario.n
-    fig, axes = plt.subplots(n + 1, 1, figsize=(9, 2.2 * (n + 1)), sharex=True)
+    plt = _pyplot()
+    run = recorded if recorded is not None else record_designs(
+        scenario, gains, paths=paths, seed=seed, t_final=t_final, dt=dt, record_every=record_every, compile=compile)
+    names = list(run.names)
+    t, n = run.t, scenario.n
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, axes = plt.subplots(n + 2, 2, figsize=(13, 2.3 * (n + 2) + 0.8), sharex=True, squeeze=False)
+
+    def style(d: int) -> dict[str, Any]:
+        return {"color": colours[d % len(colours)], "ls": _STYLES[d % len(_STYLES)]}
+
+    def label(d: int) -> str:
+        return f"{names[d]} (returned)" if names[d] == returned else names[d]
+
+    def band(ax, values, d: int, legend: bool = False) -> None:  # values (T', M), NaN after a failure
+        with warnings.catch_warnings():  # rows where every path has failed: no band there
+            warnings.simplefilter("ignore", RuntimeWarning)
+            lo, med, hi = np.nanquantile(values, [0.05, 0.5, 0.95], axis=1)
+        st = style(d)
+        ax.fill_between(t, lo, hi, color=st["color"], alpha=0.18, lw=0)
+        ax.plot(t, med, lw=1.3, label=label(d) if legend else None, **st)
+
+    alive = run.alive
+    x = np.where(alive[..., None], run.x, np.nan)
+    xi = np.where(alive[..., None], run.xi, np.nan)
     marked = False
+    scenario_kb = scenario.kb.value(torch.as_tensor(t, dtype=torch.float64)).numpy()
+    own_kb = [d for d in range(len(names)) if not np.allclose(run.kb[:, d], scenario_kb)]
     for i in range(n):
-        ax = axes[i]
-        ax.plot(t, kc[:, i], "k--", lw=1, label="±kc_i(t)" if i == 0 else None)
-        ax.plot(t, -kc[:, i], "k--", lw=1)
+        ax = axes[i, 0]
+        ax.plot(t, run.kc[:, i], "k--", lw=1, label="±kc_i(t)" if i == 0 else None)
+        ax.plot(t, -run.kc[:, i], "k--", lw=1)
         if i == 0:
-            ax.plot(t, xd[:, 0], "k-", lw=0.8, label="x_d")
-        for p, name in enumerate(names):
-            for m in range(x.shape[2]):
-                ax.plot(t, x[:, p, m, i], color=colours[p % len(colours)], lw=0.7, alpha=0.8,
-                        label=name if (m == 0 and i == 0) else None)
-        out = abs(x[..., i]) >= kc[:, i, None, None]  # (T', P, M)
-        rows = out.nonzero()[0]
+            ax.plot(t, run.xd[:, 0], "k-", lw=0.9, label="x_d")
+        for d in range(len(names)):
+            band(ax, x[:, d, :, i], d, legend=i == 0)
+        out = np.abs(x[..., i]) >= run.kc[:, i, None, None]  # (T', D, M)
+        rows, ds, ms = np.nonzero(out)
         if rows.size:
-            ax.plot(t[rows], x[..., i][out], "rx", ms=4, label="|x_i| >= kc_i" if not marked else None)
+            ax.plot(t[rows], x[rows, ds, ms, i], "rx", ms=4, label="|x_i| >= kc_i" if not marked else None)
             marked = True
-        ax.set_ylabel(f"x_{i + 1}")
-    ax = axes[n]
-    for p in range(len(names)):
-        e = x[:, p, :, 0] - xd
-        for m in range(e.shape[1]):
-            ax.plot(t, e[:, m], color=colours[p % len(colours)], lw=0.7, alpha=0.8)
-    ax.set_ylabel("e = x_1 - x_d")
-    ax.set_xlabel("t [s]")
-    handles = [h for a in axes for h in a.get_legend_handles_labels()[0]]
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
-    fig.suptitle(f"{scenario.name}: {paths} paths per gain set, same noise (seed {seed})")
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+        ax.set_ylabel(f"x_{i + 1} [-]")
+        ax = axes[i, 1]
+        shared = [d for d in range(len(names)) if d not in own_kb]
+        if shared:
+            ax.plot(t, run.kb[:, shared[0], i], "k-.", lw=1, label="±kb_i(t)" + (" (scenario)" if own_kb else ""))
+            ax.plot(t, -run.kb[:, shared[0], i], "k-.", lw=1)
+        for d in own_kb:
+            c = style(d)["color"]
+            ax.plot(t, run.kb[:, d, i], color=c, ls=(0, (5, 1, 1, 1)), lw=1.1, label=f"±kb_i(t) of {names[d]}")
+            ax.plot(t, -run.kb[:, d, i], color=c, ls=(0, (5, 1, 1, 1)), lw=1.1)
+        for d in range(len(names)):
+            band(ax, xi[:, d, :, i], d)
+        ax.set_ylabel(f"ξ_{i + 1} [-]")
+    ax_e, ax_u = axes[n, 0], axes[n + 1, 0]
+    ax_v, ax_zoom = axes[n, 1], axes[n + 1, 1]
+    e = np.where(alive, run.e, np.nan)
+    u = np.where(alive, run.u, np.nan)
+    v = np.where(alive, run.v, np.nan)
+    for d in range(len(names)):
+        band(ax_e, e[:, d], d)
+        band(ax_u, u[:, d], d)
+        band(ax_v, v[:, d], d)
+        st = transient(run, d)  # the report's transient: late level of the median |e| and settling time
+        ax_e.axhline(st.e_late_level, color=style(d)["color"], lw=0.7, ls=":")
+        if st.e_settling_s is not None:
+            ax_e.axvline(st.e_settling_s, color=style(d)["color"], lw=0.8, ls=style(d)["ls"])
+    ax_e.axhline(0.0, color="k", lw=0.6)
+    ax_e.set_ylabel("e = x_1 - x_d [-]")
+    ax_e.set_title("dotted: late level of the median |e|; vertical: its 2 % settling time", fontsize=8)
+    ax_u.set_ylabel("u = D(v) [-]")
+    c_l, c_r = run.dead_zone
+    for ax in (ax_v, ax_zoom):
+        ax.axhspan(c_l, c_r, color="0.5", alpha=0.25, lw=0,
+                   label=f"dead zone [c_l, c_r] = [{c_l:g}, {c_r:g}]" if ax is ax_v else None)
+        for c in run.dead_zone:
+            ax.axhline(c, color="k", lw=0.9, ls=":")
+    ax_v.set_ylabel("v [-]")
+    # the dead zone at its own scale: the medians of v (the design's style) and u (thin) within a few widths of it
+    width = max(abs(c_l), abs(c_r))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for d in range(len(names)):
+            ax_zoom.plot(t, np.nanmedian(v[:, d], axis=1), lw=1.2, **style(d))
+            ax_zoom.plot(t, np.nanmedian(u[:, d], axis=1), lw=0.6, color=style(d)["color"], alpha=0.7)
+    ax_zoom.set_ylim(c_l - 3 * width, c_r + 3 * width)
+    ax_zoom.set_ylabel("v, u near the\ndead zone [-]")
+    ax_zoom.set_title("medians: v (design's line) and u = D(v) (thin), between the thresholds c_l, c_r", fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    handles, labels = [], []
+    for a in axes.flat:
+        for h, lab in zip(*a.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=8, frameon=False)
+    fig.suptitle(f"{scenario.name}: {run.paths} paths per design on the same noise (seed {run.seed}); "
+                 "median and 5-95 % band", fontsize=10)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.98))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def plot_history(history: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> None:
-    """Cost and its parts, violation fraction and gradient norm per iteration, to a PNG."""
+#: The cost and its parts, as the history names them (those present and not zero throughout are drawn).
+_COST_TERMS = ("cost", "tracking_late", "tracking", "effort", "barrier", "peak", "failure", "risk", "violation")
+
+
+def _positive(v: Any) -> float:
+    """v where a log axis can draw it, else NaN (a gap, not a floor)."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return math.nan
+    return f if f > 0 and math.isfinite(f) else math.nan
+
+
+def plot_history(history: Sequence[IterationRecord | Mapping[str, Any]], path: str | os.PathLike) -> None:
+    """Cost and its parts, violation fraction and gradient norm per iteration, to a PNG.
+
+    `history`: the tuner's records (tuning.records.IterationRecord), or their dict forms (a
+    gains.json's "history"). Only the cost terms the history has are drawn, and of those only
+    the ones not zero throughout; a zero or missing value is a gap on the log axis."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    it = [h["iteration"] for h in history]
+    history = [h if isinstance(h, IterationRecord) else IterationRecord.from_dict(h) for h in history]
+    import numpy as np
+
+    it = [h.iteration for h in history]
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     ax = axes[0]
-    for key in ("cost", "tracking_late", "tracking", "barrier", "peak", "failure"):
-        vals = [max(float(h.get(key, 0.0)), 1e-12) for h in history]
-        ax.semilogy(it, vals, label=key, lw=1.2 if key == "cost" else 0.8)
-    checks = [(h["iteration"], h["check_score"]) for h in history if h.get("check_passed")]
+    for key in _COST_TERMS:
+        vals = [_positive(h.columns.get(key)) for h in history]
+        if all(np.isnan(vals)):  # a term the history lacks, or zero throughout: not drawn
+            continue
+        ax.semilogy(it, vals, label=key, lw=1.2 if key == "cost" else 0.8, marker="." if len(it) < 30 else None)
+    checks = [(h.iteration, h.check.score) for h in history if h.check is not None and h.check.passed]
     if checks:
         ax.semilogy(*zip(*checks, strict=True), "k*", label="check passed (score)")
     ax.legend(fontsize=7, ncol=2)
-    ax.set_ylabel("cost")
-    axes[1].plot(it, [h["violation_fraction"] for h in history])
-    axes[1].set_ylabel("violation fraction\n(minibatch)")
-    axes[2].semilogy(it, [max(float(h["grad_norm"]), 1e-12) for h in history])
-    axes[2].set_ylabel("grad norm")
+    ax.set_ylabel("minibatch cost [-]")
+    axes[1].plot(it, [h.violation_fraction for h in history])
+    axes[1].set_ylabel("violation fraction\n(minibatch) [-]")
+    axes[2].semilogy(it, [_positive(h.columns.get("grad_norm")) for h in history])
+    axes[2].set_ylabel("grad norm [-]")
     axes[2].set_xlabel("iteration")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -22,24 +22,37 @@ def _fmt(v: float | None) -> str:
 def comparison_table(reports: Mapping[str, VerificationReport]) -> str:
     """A plain-text table, one column per candidate (e.g. paper, tuned, random search).
 
-    Rows: rms_e, rms_e_late with its bias (mean e) and spread (sd e) over [T/2, T], max |e|, violating paths, violation fraction with its one-sided
-    Clopper-Pearson upper bound, rms u, failed fraction, verified. Every column ran on the same
-    noise seeds (listed under the table).
+    Rows: rms_e, rms_e_late with its bias (mean e) and spread (sd e) over [T/2, T], max |e|, the
+    transient of |e| (overshoot and 2 % settling time of the median path, on a recorded run of a
+    few paths; docs/guide.md, "Verification statistics"), violating paths with the time and
+    bound of the earliest violation's first hit and the violating paths per channel, violation
+    fraction with its one-sided Clopper-Pearson upper bound, rms u, failed fraction, verified.
+    Every column ran on the same noise seeds (listed under the table).
     """
     names = list(reports)
     first = next(iter(reports.values()))
     conf = f"{100 * first.confidence:g}%"
     rows = [
-        ("rms_e", [_fmt(r.metrics["rms_e"]) for r in reports.values()]),
-        ("rms_e_late", [_fmt(r.metrics["rms_e_late"]) for r in reports.values()]),
-        ("  mean e (bias), late", [_fmt(r.metrics.get("mean_e_late")) for r in reports.values()]),
-        ("  sd e, late", [_fmt(r.metrics.get("sd_e_late")) for r in reports.values()]),
-        ("max |e|", [_fmt(r.metrics["max_abs_e"]) for r in reports.values()]),
+        ("rms_e", [_fmt(r.metrics.rms_e) for r in reports.values()]),
+        ("rms_e_late", [_fmt(r.metrics.rms_e_late) for r in reports.values()]),
+        ("  mean e (bias), late", [_fmt(r.metrics.mean_e_late) for r in reports.values()]),
+        ("  sd e, late", [_fmt(r.metrics.sd_e_late) for r in reports.values()]),
+        ("max |e|", [_fmt(r.metrics.max_abs_e) for r in reports.values()]),
+    ]
+    if any(r.metrics.transient_paths for r in reports.values()):
+        paths = max(r.metrics.transient_paths or 0 for r in reports.values())
+        rows += [
+            (f"  |e| overshoot ({paths} paths)", [_fmt(r.metrics.e_overshoot) for r in reports.values()]),
+            ("  settling time (2 %)", [_settling(r) for r in reports.values()]),
+        ]
+    rows += [
         ("violating paths", [f"{r.violations}/{r.paths}" for r in reports.values()]),
+        ("  first bound hit", [_first_hit(r) for r in reports.values()]),
+        ("  by channel", [_by_channel(r) for r in reports.values()]),
         ("violation fraction", [_fmt(r.violation_fraction) for r in reports.values()]),
         (f"  {conf} upper bound", [_fmt(r.upper) for r in reports.values()]),
-        ("rms u", [_fmt(r.metrics["rms_u"]) for r in reports.values()]),
-        ("failed fraction", [_fmt(r.metrics["failed_fraction"]) for r in reports.values()]),
+        ("rms u", [_fmt(r.metrics.rms_u) for r in reports.values()]),
+        ("failed fraction", [_fmt(r.metrics.failed_fraction) for r in reports.values()]),
         (f"verified (bound <= {first.level:g})", ["yes" if r.verified else "no" for r in reports.values()]),
         ("  P(a fresh re-run passes)", [_fmt(r.rerun_pass_probability) if r.rerun_pass_probability is None
                                         else f"{r.rerun_pass_probability:.3f}" for r in reports.values()]),
@@ -57,6 +70,30 @@ def comparison_table(reports: Mapping[str, VerificationReport]) -> str:
         f"{first.dtype}, seeds {seed_txt} ({first.batch} paths each)"
     )
     return "\n".join(lines)
+
+
+def _settling(r: VerificationReport) -> str:
+    m = r.metrics
+    if m.transient_paths is None:
+        return "-"
+    return f"> {r.t_final:g} s" if m.e_settling_s is None else f"{_fmt(m.e_settling_s)} s"
+
+
+def _first_hit(r: VerificationReport) -> str:
+    """'0.01 s, x_3' (|x_3| reached kc_3), 'ξ_2' (a barrier), 'failure'; '-' without a violation."""
+    m = r.metrics
+    if m.first_violation_s is None:
+        return "-"
+    where = {"kc": f"x_{m.first_violation_channel}", "kb": f"ξ_{m.first_violation_channel}",
+             "failure": "failure"}.get(m.first_violation_bound or "", "?")
+    return f"{_fmt(m.first_violation_s)} s, {where}"
+
+
+def _by_channel(r: VerificationReport) -> str:
+    m = r.metrics
+    if m.violations_by_channel is None or not r.violations:
+        return "-"
+    return "/".join(str(k) for k in m.violations_by_channel)
 
 
 def gains_table(gains: Mapping[str, Mapping[str, object]]) -> str:

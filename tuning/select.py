@@ -23,6 +23,7 @@ from cfc_torch import Gains, Scenario
 
 from .checks import report_score
 from .cost import CostWeights
+from .records import Source, SourceKind
 from .verify import VerificationReport, VerificationSettings, verify_population
 
 __all__ = ["FinalOutcome", "fixed_sequence", "select_and_verify"]
@@ -34,14 +35,14 @@ class FinalOutcome:
 
     Attributes:
         gains: what to return (the tuned candidate, or the start as a fallback).
-        source: "iteration k", "start (fallback: ...)", ...
+        source: where it came from (an iteration, the start, the start as a fallback, ...).
         report: its verification report (the claim).
         table: {name: report} of every candidate run on the same held-out noise (tuned, paper,
             start, baselines) for the comparison table; the reference rows are not claims.
     """
 
     gains: Gains
-    source: str
+    source: Source
     report: VerificationReport
     table: dict[str, VerificationReport] = field(default_factory=dict)
 
@@ -64,7 +65,7 @@ def select_and_verify(
     scenario: Scenario,
     selected: Gains,
     *,
-    source: str,
+    source: Source | str,
     start: Gains | None,
     start_passed_check: bool,
     references: dict[str, Gains],
@@ -75,8 +76,10 @@ def select_and_verify(
     """Verify the selected gains on held-out noise, with the references on the same noise.
 
     With a fallback possible (a start that passed its check, other than the selected gains),
-    the claim follows `fixed_sequence`; otherwise the selected gains are the one claim.
+    the claim follows `fixed_sequence`; otherwise the selected gains are the one claim. `source`
+    says where the selected gains came from (a `tuning.records.Source`, or its text).
     """
+    source = Source.parse(source)
     names = ["tuned"] + [k for k in references if k != "tuned"]
     cands = [selected] + [references[k] for k in names[1:]]
     start_name = next((k for k in names[1:] if references[k] is start), None)  # e.g. start = paper gains
@@ -86,14 +89,14 @@ def select_and_verify(
         start_name = "start"
     reports = dict(zip(names, verify_population(scenario, cands, verification, progress=progress), strict=True))
     rep = reports["tuned"]
-    if start is None or not start_passed_check or source == "start":
+    if start is None or not start_passed_check or source.kind is SourceKind.START:
         return FinalOutcome(gains=selected, source=source, report=rep, table=reports)
     start_rep = reports[start_name]
     worse = report_score(rep, weights) > report_score(start_rep, weights)
     pick, verified = fixed_sequence(start_rep.verified, rep.verified, worse)
     if pick == "start":
         why = "tuned gains failed held-out verification" if not rep.verified else "tuned gains scored worse than the start"
-        return FinalOutcome(gains=start, source=f"start (fallback: {why})", report=start_rep, table=reports)
+        return FinalOutcome(gains=start, source=Source.fallback(why), report=start_rep, table=reports)
     if not verified and rep.verified:
         rep = dataclasses.replace(rep, verified=False, reason=(
             f"{rep.reason}; not claimed: the fixed-sequence test stops at the start, which was tested first "

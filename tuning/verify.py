@@ -18,6 +18,7 @@ numbers), which is also what makes the tuned-versus-paper table a paired compari
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -34,6 +35,7 @@ from cfc_torch import Design, Gains, InfeasibleScenarioError, Scenario, Scenario
 
 from . import distributed
 from .ledger import Ledger, LedgerError, current_folder, key_id, path_in, verification_key
+from .records import VerificationMetrics, _as_read, _layout
 from .screen import SCREEN_MARGIN, simulate_screened
 from .seeds import seed_for
 from .threads import available_cores, intra_op_threads, probe_threads
@@ -165,12 +167,12 @@ class VerificationReport:
             `confidence_effective` (= confidence unless several looks were taken).
         level, confidence, looks: the request.
         reason: one sentence, why verified or not.
-        metrics: SPEC §6 metrics: rms_e, rms_e_late, rms_u, rms_v over the paths that did not
-            fail (`tracked_paths` of them; None if every path failed), mean_e_late (the mean of e
-            over [T/2, T] and those paths: the bias) and sd_e_late = sqrt(rms_e_late² −
-            mean_e_late²) (the spread about it), max_abs_e, max_abs_u,
-            max_abs_v, peak_x, peak_xi (per channel, max over paths), first_violation_s,
-            failed_fraction.
+        metrics: SPEC §6 metrics (`tuning.records.VerificationMetrics`): rms_e, rms_e_late,
+            rms_u, rms_v over the paths that did not fail (`tracked_paths` of them; None if every
+            path failed), mean_e_late (the mean of e over [T/2, T] and those paths: the bias) and
+            sd_e_late = sqrt(rms_e_late² − mean_e_late²) (the spread about it), max_abs_e,
+            max_abs_u, max_abs_v, peak_x, peak_xi (per channel, max over paths),
+            first_violation_s, failed_fraction.
         bridge_expected_extra: expected grid-missed crossings (Brownian bridge) or None.
         seeds, batch, t_final, dt, dtype, role: how the noise was drawn (reproducible).
         early_stopped, warnings, wall_s, engine (simulate's code path: "eager", "compiled", ...).
@@ -202,7 +204,7 @@ class VerificationReport:
     confidence_effective: float
     looks: int
     reason: str
-    metrics: dict[str, Any]
+    metrics: VerificationMetrics
     bridge_expected_extra: float | None
     seeds: list[int]
     batch: int
@@ -222,13 +224,28 @@ class VerificationReport:
     rerun_pass_probability: float | None = None
     threads: int = 1
     thread_probe: dict[str, float] | None = None
+    extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    layout: tuple[str, ...] = field(default=(), compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.metrics, dict):  # a report built from plain metrics
+            object.__setattr__(self, "metrics", VerificationMetrics.from_dict(self.metrics))
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = {f.name: copy.deepcopy(getattr(self, f.name)) for f in dataclasses.fields(self)
+             if f.name not in ("extra", "layout")}
+        d["metrics"] = self.metrics.to_dict()
+        d.update(copy.deepcopy(self.extra))
+        return _as_read(d, self.layout)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> VerificationReport:
-        return cls(**data)
+        """The report of its dict form (gains.json's "verification", cfc-verify's --json), of any version."""
+        names = {f.name for f in dataclasses.fields(cls)} - {"extra", "layout"}
+        kw = {k: copy.deepcopy(v) for k, v in data.items() if k in names}
+        kw["metrics"] = VerificationMetrics.from_dict(data["metrics"])
+        rep = cls(**kw, extra={k: copy.deepcopy(v) for k, v in data.items() if k not in names})
+        return dataclasses.replace(rep, layout=_layout(data, rep.to_dict()))
 
     def line(self) -> str:
         """One human line, e.g. 'VERIFIED: 0 of 3000 paths violate (95% upper bound 9.98e-04 <= 1e-03)'."""
@@ -251,6 +268,10 @@ class _Part:
     (tuning.ledger) and every rank folds the same values in batch order.
     top: the batch's largest per-path worst ratios, largest first: at least `keep` of them
     (or all), and every ratio >= 1 or NaN, which is all `_Accumulator.top` and `tail` ever use.
+    first_index: the batch's earliest violating path (-1: none); first_hits: the bounds it
+    reached, [bound, channel] each ("kc" for |x_i| >= kc_i, "kb" for |ξ_i| >= kb_i, channels
+    from 1); reached: per channel, violating paths that reached a bound of that channel. A
+    ledger batch of a version without them has their defaults (none known).
     """
 
     paths: int
@@ -267,6 +288,9 @@ class _Part:
     hits: int
     T: float
     Tl: float
+    first_index: int = -1
+    first_hits: list[list[Any]] = field(default_factory=list)
+    reached: list[int] | None = None
 
     @classmethod
     def of(cls, res: cfc_torch.Result, i: int | None, keep: int) -> _Part:
@@ -291,11 +315,19 @@ class _Part:
         if res.bridge_crossing is not None:
             bc = sel(res.bridge_crossing)
             bridge = float(torch.where(viol, torch.zeros_like(bc), bc).sum())
+        px, pxi = sel(res.peak_x), sel(res.peak_xi)  # (M, n)
+        reach = viol[:, None] & ((px >= 1.0) | (pxi >= 1.0))
+        tv = sel(res.t_violated)
+        first = int(torch.argmin(tv)) if bool(viol.any()) else -1
+        first_hits = [] if first < 0 else (
+            [["kc", c + 1] for c in range(px.shape[-1]) if bool(px[first, c] >= 1.0)]
+            + [["kb", c + 1] for c in range(pxi.shape[-1]) if bool(pxi[first, c] >= 1.0)])
         return cls(paths=viol.numel(), k=int(viol.sum()), failed=int(sel(res.failed).sum()), tracked=int(ok.sum()),
                    sums=sums, max={name: float(sel(getattr(res, name)).max()) for name in _MAXES},
                    peak_x=sel(res.peak_x).max(dim=0).values.tolist(), peak_xi=sel(res.peak_xi).max(dim=0).values.tolist(),
                    first_violation=float(sel(res.t_violated).min()), bridge=bridge, top=top, hits=hits,
-                   T=res.steps * res.dt, Tl=res.late_duration)
+                   T=res.steps * res.dt, Tl=res.late_duration, first_index=first, first_hits=first_hits,
+                   reached=reach.sum(dim=0).tolist())
 
 
 class _Accumulator:
@@ -316,6 +348,10 @@ class _Accumulator:
         self.bridge = None
         self.T = 0.0
         self.Tl = 0.0
+        self.batches = 0
+        self.first_at: tuple[int, int] | None = None  # (batch, path in it) of the earliest violation
+        self.first_hits: list[list[Any]] = []
+        self.reached: list[int] | None = [0] * n
 
     def fold(self, p: _Part) -> None:
         self.paths += p.paths
@@ -330,7 +366,13 @@ class _Accumulator:
             self.max[name] = max(self.max[name], p.max[name])
         self.peak_x = [max(a, b) for a, b in zip(self.peak_x, p.peak_x, strict=True)]
         self.peak_xi = [max(a, b) for a, b in zip(self.peak_xi, p.peak_xi, strict=True)]
+        if p.first_violation < self.first_violation:
+            self.first_at = (self.batches, p.first_index) if p.first_index >= 0 else None
+            self.first_hits = [list(h) for h in p.first_hits]
         self.first_violation = min(self.first_violation, p.first_violation)
+        self.reached = None if self.reached is None or p.reached is None else [
+            a + b for a, b in zip(self.reached, p.reached, strict=True)]
+        self.batches += 1
         if p.bridge is not None:
             self.bridge = p.bridge + (self.bridge or 0.0)
         self.T = p.T
@@ -357,7 +399,7 @@ class _Accumulator:
         # Every ratio at or beyond the bound, too: past k of them their count is the estimate.
         return cfc_torch.tail_exceedance(self.top(max(k + 1, self.hits)), self.paths, k=k)
 
-    def metrics(self) -> dict[str, Any]:
+    def metrics(self) -> VerificationMetrics:
         n = max(self.paths, 1)
         m = self.tracked
 
@@ -366,22 +408,26 @@ class _Accumulator:
 
         rms_late = rms("int_e2_late", self.Tl)
         mean_late = self.sums["int_e_late"] / (m * self.Tl) if m and math.isfinite(self.sums["int_e_late"]) else None
-        return {
-            "rms_e": rms("int_e2", self.T),
-            "rms_e_late": rms_late,
-            "mean_e_late": mean_late,
-            "sd_e_late": None if mean_late is None else math.sqrt(max(rms_late**2 - mean_late**2, 0.0)),
-            "max_abs_e": self.max["max_abs_e"],
-            "rms_u": rms("int_u2", self.T),
-            "max_abs_u": self.max["max_abs_u"],
-            "rms_v": rms("int_v2", self.T),
-            "max_abs_v": self.max["max_abs_v"],
-            "peak_x": self.peak_x,
-            "peak_xi": self.peak_xi,
-            "first_violation_s": None if math.isinf(self.first_violation) else self.first_violation,
-            "failed_fraction": self.failed / n,
-            "tracked_paths": m,
-        }
+        return VerificationMetrics(
+            rms_e=rms("int_e2", self.T),
+            rms_e_late=rms_late,
+            mean_e_late=mean_late,
+            sd_e_late=None if mean_late is None else math.sqrt(max(rms_late**2 - mean_late**2, 0.0)),
+            max_abs_e=self.max["max_abs_e"],
+            rms_u=rms("int_u2", self.T),
+            max_abs_u=self.max["max_abs_u"],
+            rms_v=rms("int_v2", self.T),
+            max_abs_v=self.max["max_abs_v"],
+            peak_x=self.peak_x,
+            peak_xi=self.peak_xi,
+            first_violation_s=None if math.isinf(self.first_violation) else self.first_violation,
+            failed_fraction=self.failed / n,
+            tracked_paths=m,
+            first_violation_channel=self.first_hits[0][1] if len(self.first_hits) == 1 else None,
+            first_violation_bound=self.first_hits[0][0] if len(self.first_hits) == 1 else (
+                "failure" if self.first_at is not None and not self.first_hits else None),
+            violations_by_channel=None if self.reached is None or not self.paths else list(self.reached),
+        )
 
 
 def _decide(k: int, n: int, upper: float, *, level: float, confidence: float, reasons: list[str], stopped: bool,
@@ -635,6 +681,13 @@ def verify_population(
         _rounds(tally, len(seeds), simulate, tag=tag, book=book, group=group,
                 progress=None if progress is None else lambda: progress(tally.done, s.paths))
     acc, stopped, seeds_used, engine = tally.acc, tally.stopped, tally.seeds, tally.engine
+    if s.role == "verify":  # the first hit of an earliest violating path that reached several bounds
+        for i, a in enumerate(acc):
+            if a.first_at is not None and len(a.first_hits) > 1:
+                b, m = a.first_at
+                a.first_hits = _first_hit(scenario, designs[i], seed=seeds_used[b],
+                                          paths=min(s.batch, s.paths - b * s.batch), index=m,
+                                          t_first=a.first_violation, dt=dt, total=t_final)
     wall = time.perf_counter() - t0
     out = []
     for i, a in enumerate(acc):
@@ -653,6 +706,32 @@ def verify_population(
             if a.paths else None, threads=threads, thread_probe=probe,
         ))
     return out
+
+
+def _first_hit(scenario: Scenario, design: Design, *, seed: int, paths: int, index: int, t_first: float, dt: float,
+               total: float) -> list[list[Any]]:
+    """[[bound, channel]] of the first bound that path `index` of the batch (seed, paths) reached,
+    from a float64 re-run of that path alone up to its first violation, every step recorded."""
+    steps = min(round(total / dt), math.floor(t_first / dt + 0.5) + 1)
+    sc = design.scenario(scenario)
+    with cfc_torch.noise.NoiseStream(paths, sc.plant.r, seed, dtype=torch.float64, device="cpu") as stream:
+        noise = torch.cat([stream.take(min(cfc_torch.noise.BLOCK, steps - k))[:, index: index + 1]
+                           for k in range(0, steps, cfc_torch.noise.BLOCK)])
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", ScenarioWarning)
+        res = cfc_torch.simulate(sc, design.gains, t_final=steps * dt, dt=dt, noise=noise, record_every=1)
+    t = res.t.to(torch.float64)
+    kb = (design.gains.kb if design.gains.kb is not None else sc.kb).value(t).to(torch.float64)
+    rx = res.x[:, 0].abs().to(torch.float64) / sc.kc.value(t).to(torch.float64)  # (T', n)
+    rxi = res.xi[:, 0].abs().to(torch.float64) / kb
+    hit = (rx >= 1.0) | (rxi >= 1.0)
+    rows = hit.any(dim=1).nonzero()
+    if not rows.numel():
+        return []
+    k = int(rows[0])
+    ratio = torch.where(rx[k] >= rxi[k], rx[k], rxi[k])
+    c = int(torch.argmax(torch.where(hit[k], ratio, torch.zeros_like(ratio))))
+    return [["kc" if bool(rx[k, c] >= 1.0) else "kb", c + 1]]
 
 
 def verify(scenario: Scenario, gains: Gains | Design, settings: VerificationSettings = VerificationSettings(), *,

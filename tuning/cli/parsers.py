@@ -119,7 +119,9 @@ def tune_parser() -> argparse.ArgumentParser:
     v.add_argument("--level", type=float, help="required bound on the violation probability (default 1e-3)")
     v.add_argument("--confidence", type=float, help="of the Clopper-Pearson bound (default 0.95)")
     v.add_argument("--bridge", action="store_true", help="also estimate between-step crossings (Brownian bridge)")
-    p.add_argument("--plots", action="store_true", help="write trajectories.png and history.png to --out")
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=None,
+                   help="write trajectories.png and history.png to --out (default, where matplotlib is importable; "
+                   "--no-plots: skip them)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
 
