@@ -26,6 +26,7 @@ from .noise import make_noise as make_noise
 from .plant import Plant as Plant
 from .result import EngineInfo as EngineInfo
 from .result import EngineKind as EngineKind
+from .result import Metrics as Metrics
 from .result import PathStatus as PathStatus
 from .result import Result as Result
 from .scenario import InitialState as InitialState

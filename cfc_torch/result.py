@@ -13,7 +13,38 @@ import torch
 
 from .stats import clopper_pearson_upper
 
-__all__ = ["Result", "PathStatus", "EngineKind", "EngineInfo"]
+__all__ = ["Result", "Metrics", "PathStatus", "EngineKind", "EngineInfo"]
+
+
+def _short(v: Any) -> str:
+    """A value rounded for reading: 4 significant digits, lists element-wise, dicts as k=v."""
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    if isinstance(v, int):
+        return f"{v:,}"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_short(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return ", ".join(f"{k}={_short(x)}" for k, x in v.items() if x) or "-"
+    return str(v)
+
+
+class Metrics(dict):
+    """The SPEC §6 metrics of one candidate: a dict of full-precision numbers (``m["rms_e"]``,
+    `to_dict`) that prints as a short table, one metric per line, 4 significant digits."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The numbers, as a plain dict."""
+        return dict(self)
+
+    def __str__(self) -> str:
+        width = max(map(len, self), default=0)
+        return "\n".join(f"{k:<{width}}  {_short(v)}" for k, v in self.items())
+
+    def __repr__(self) -> str:
+        return str(self)
 
 
 class PathStatus(enum.IntEnum):
@@ -200,8 +231,9 @@ class Result:
         """P, the number of gain candidates, or None when the gains had no population dimension."""
         return self.failed.shape[0] if self.failed.dim() == 2 else None
 
-    def metrics(self, confidence: float = 0.95) -> dict[str, Any]:
-        """SPEC §6 metrics of a one-candidate result, as one dict (see `metrics_per_candidate`).
+    def metrics(self, confidence: float = 0.95) -> Metrics:
+        """SPEC §6 metrics of a one-candidate result (see `metrics_per_candidate`): a `Metrics`,
+        a dict that prints as a short rounded table; ``.to_dict()`` gives the plain numbers.
 
         A result with a population gives the list of `metrics_per_candidate` and a
         DeprecationWarning: use `metrics_per_candidate()`, whose type does not depend on P.
@@ -213,7 +245,7 @@ class Result:
             return self.metrics_per_candidate(confidence)
         return self.metrics_per_candidate(confidence)[0]
 
-    def metrics_per_candidate(self, confidence: float = 0.95) -> list[dict[str, Any]]:
+    def metrics_per_candidate(self, confidence: float = 0.95) -> list[Metrics]:
         """SPEC §6 metrics over the paths, one dict per candidate (one entry without a population).
 
         Keys: paths; tracked_paths (paths that did not fail); rms_e = sqrt(mean ∫e² dt / T),
@@ -232,7 +264,7 @@ class Result:
                 return [self._metrics_of(None, confidence)]
             return [self._metrics_of(p, confidence) for p in range(self.population)]
 
-    def _metrics_of(self, p: int | None, confidence: float) -> dict[str, Any]:
+    def _metrics_of(self, p: int | None, confidence: float) -> Metrics:
         def sel(t: torch.Tensor) -> torch.Tensor:
             return t if p is None else t[p]
 
@@ -270,4 +302,4 @@ class Result:
         if self.bridge_crossing is not None:
             bc = sel(self.bridge_crossing)
             out["bridge_expected_extra"] = float(torch.where(viol, torch.zeros_like(bc), bc).sum())
-        return out
+        return Metrics(out)

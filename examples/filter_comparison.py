@@ -51,7 +51,7 @@ from tuning.seeds import seed_for
 from tuning.sensitivity import student_t_quantile
 
 HERE = Path(__file__).resolve().parent
-TUNED = HERE / "results" / "paper_example_1_tuned.json"
+TUNED = HERE / "results" / "paper_example_1_tail_level_2e-4.json"  # the design docs/paper_comparison.md measures
 #: gains tuned for a variant of example 1 (cfc-tune on tuning/configs/paper_example_1_<variant>.toml)
 #: (levant: the paper's design tuned with the same settings as the variants)
 VARIANT_TUNED = {"levant": HERE / "results" / "paper_example_1_levant_tuned.json",

@@ -5,7 +5,8 @@ one sample path (the same noise for both), with the bounds:
 fig2_x1.png (x_1 against x_d, ±kc_1, and e = x_1 - x_d), fig3_x2.png and fig4_x3.png (x_2, x_3
 against ±kc_i), fig5_theta.png (θ̂_i), fig6_r.png (r_i), fig7_u_v.png (v with the dead-zone
 thresholds, and u). The second design defaults to the shipped tuned gains of example 1
-(examples/results/paper_example_1_tuned.json); --gains picks another file. The noise is
+(examples/results/paper_example_1_tail_level_2e-4.json, the main job's design at check level
+2e-4, which docs/paper_comparison.md measures); --gains picks another file. The noise is
 held out (seeds of the "verify" role, batch indices from 90,000, never used for tuning).
 
     python examples/paper_figures.py --out docs/figures              # 1,000 paths of 30 s (a few minutes)
@@ -32,7 +33,7 @@ from tuning.plots import plot_paper_figures
 from tuning.seeds import seed_for
 
 HERE = Path(__file__).resolve().parent
-TUNED = HERE / "results" / "paper_example_1_tuned.json"
+TUNED = HERE / "results" / "paper_example_1_tail_level_2e-4.json"  # the design docs/paper_comparison.md measures
 SEED_INDEX = 90_000  # figure batches use seed_for(seed, "verify", 90_000 + j): held out, apart from verification's
 
 

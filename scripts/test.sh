@@ -1,7 +1,13 @@
 #!/usr/bin/env bash
-# The README's test command: set-up (idempotent), then the fast suite (slow tests: -m slow).
+# The README's test command: set-up (idempotent), then the fast suite on every core
+# (pytest-xdist; PYTEST_WORKERS=1 runs it in one process). Slow tests: -m slow.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-python3 -m pytest -q "$@"
+workers=${PYTEST_WORKERS:-auto}
+if [ "$workers" = 1 ]; then
+  python3 -m pytest -q "$@"
+else
+  python3 -m pytest -q -n "$workers" "$@"
+fi

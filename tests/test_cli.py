@@ -18,7 +18,8 @@ from tuning.cli.parsers import as_request, tune_parser
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "results" / "paper_gains_example_1.json"
 TINY = ["--preset", "paper-example-1", "--iterations", "2", "--paths", "4", "--horizon", "0.2", "--check-every", "1",
-        "--check-paths", "4", "--verify-paths", "8", "--verify-batch", "8", "--no-progress", "--no-compile"]
+        "--check-paths", "4", "--verify-paths", "8", "--verify-batch", "8", "--no-progress", "--no-compile",
+        "--no-plots"]  # figures by default: test_tune_writes_the_figures_by_default
 
 
 @pytest.fixture
@@ -32,6 +33,7 @@ def _strip(history):
     return [{k: v for k, v in h.items() if k != "wall_s"} for h in history]
 
 
+@pytest.mark.slow
 def test_tune_happy_path(tmp_path, capsys):
     out = tmp_path / "run"
     rc = cli.tune_main([*TINY, "--out", str(out)])
@@ -62,11 +64,13 @@ def test_start_choice(tmp_path, capsys):
     # Default --start auto: the paper gains and their gentle variant (c_i = c_min + 0.1) are checked
     # on the check batch and the tuner starts from the better; the choice is recorded.
     out = tmp_path / "auto"
-    cli.tune_main([*TINY, "--iterations", "0", "--check-paths", "40", "--horizon", "3.0", "--out", str(out)])
+    # one check batch of 200 paths (batches of --verify-batch): one simulate call per candidate population
+    cli.tune_main([*TINY, "--iterations", "0", "--check-paths", "200", "--verify-batch", "200", "--horizon", "1.5",
+                   "--out", str(out)])
     data = json.loads((out / "gains.json").read_text())
     start = data["start"]
     assert set(start["candidates"]) == {"paper", "gentle"}
-    assert start["chosen"] == "gentle"  # the paper gains violate on about half the paths within 3 s
+    assert start["chosen"] == "gentle"  # the paper gains violate on 7 of the 200 paths within 1.5 s
     assert start["gains"]["c"] == pytest.approx([1.6] * 3)
     assert start["candidates"]["paper"]["violations"] > 0 == start["candidates"]["gentle"]["violations"]
     assert "better of paper / gentle" in capsys.readouterr().err
@@ -77,6 +81,18 @@ def test_start_choice(tmp_path, capsys):
     assert data["start"]["gains"]["zeta"] == 20.0  # only c moves
 
 
+def test_tune_writes_the_figures_by_default(tmp_path, capsys):
+    # Without --no-plots a run ends with trajectories.png (the table's designs on the recorded
+    # held-out paths) and history.png, and says so; --no-plots leaves both out.
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "run"
+    args = [a for a in TINY if a != "--no-plots"]
+    cli.tune_main([*args, "--iterations", "1", "--out", str(out)])
+    assert (out / "trajectories.png").stat().st_size > 10_000 and (out / "history.png").stat().st_size > 5_000
+    assert f"wrote {out / 'trajectories.png'}, {out / 'history.png'}" in capsys.readouterr().out
+
+
+@pytest.mark.slow
 def test_tune_exit_0_when_verified(tmp_path, safe_gains, capsys):
     out = tmp_path / "run"
     rc = cli.tune_main([*TINY, "--out", str(out), "--start", str(safe_gains), "--tune", "c", "--level", "0.5"])
@@ -246,6 +262,7 @@ def test_out_folder_rules(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_and_resume_gives_the_same_result(tmp_path, monkeypatch, capsys):
     ref = tmp_path / "ref"
     args = [*TINY, "--iterations", "3"]
@@ -305,6 +322,7 @@ def test_verify_happy_and_bad(tmp_path, safe_gains, capsys):
     assert "infeasible" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_ctrl_c_while_the_tuner_sets_up_is_a_clean_interrupt(tmp_path, monkeypatch, capsys):
     # The window between the start-choice checkpoint and the tuner's own handler (a real
     # SIGINT once landed in torch's import inside the optimiser's construction).
@@ -400,6 +418,7 @@ def test_real_sigint_and_resume(tmp_path):
     assert a["gains"] == b["gains"] and _strip(a["history"]) == _strip(b["history"])
 
 
+@pytest.mark.slow
 def test_the_default_compiled_path_reports_its_engine(tmp_path, safe_gains, capsys):
     """cfc-verify compiles by default; its JSON says the compiled engine ran, or why it fell back."""
     out = tmp_path / "v.json"
@@ -527,3 +546,18 @@ def test_a_half_written_checkpoint_exits_2_naming_the_file_and_the_fix(tmp_path,
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert err.startswith(f"error: {ckpt} is not a readable checkpoint (cut short or damaged"), err
         assert err.endswith("delete it to start afresh, or pick a new --out"), err
+
+
+@pytest.mark.parametrize("which", ["tune", "verify"])
+def test_help_stands_alone(which):
+    # --help names no file a user does not have (SPEC, NUMERICS, a source file), every flag has
+    # help text, and the exit codes are listed.
+    import re
+
+    from tuning.cli import parsers
+
+    parser = parsers.tune_parser() if which == "tune" else parsers.verify_parser()
+    text = parser.format_help()
+    assert not re.findall(r"SPEC|NUMERICS|\w+\.py\b", text)
+    assert all(a.help for a in parser._actions), [a.option_strings for a in parser._actions if not a.help]
+    assert "exit codes:" in text and "2 bad input" in text and "130 interrupted" in text

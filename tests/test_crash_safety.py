@@ -67,6 +67,7 @@ def _killed_then_resumed(tmp_path: Path, kill_at: str, resume: str = "on") -> Pa
     "ckpt-partial:4",  # while a tuning checkpoint is written: half its bytes in the temp file
     "sim-verify:2",  # in the held-out verification, the second batch
 ])
+@pytest.mark.slow
 def test_a_kill_resumes_to_the_same_result(tmp_path, reference, kill_at):
     assert _outcome(_killed_then_resumed(tmp_path, kill_at)) == reference
 
@@ -84,6 +85,7 @@ def test_a_kill_anywhere_resumes_to_the_same_result(tmp_path, reference, kill_at
     assert _outcome(_killed_then_resumed(tmp_path, kill_at, resume)) == reference
 
 
+@pytest.mark.slow
 def test_resume_auto_runs_continues_and_refuses_another_job(tmp_path, capsys):
     out = tmp_path / "run"
     small = ["--preset", "paper-example-1", "--iterations", "1", "--paths", "4", "--horizon", "0.05", "--start",
@@ -135,6 +137,7 @@ def _process_state():
     return list(warnings.filters), torch.get_num_threads(), torch.get_default_dtype(), mask
 
 
+@pytest.mark.slow
 def test_a_tune_interrupted_and_resumed_five_times_ends_where_an_uninterrupted_one_does(tmp_path):
     from tuning.optimise import TuningInterrupted
     from tuning.run import run_job

@@ -208,6 +208,7 @@ def test_the_kept_worst_ratios_give_the_tail_and_top_of_all_paths(ex1):
 
 
 # ---------------------------------------------------------------------------- the ledger (one process)
+@pytest.mark.slow
 def test_ledger_resume_equals_an_uninterrupted_run(ex1, tmp_path):
     s = VerificationSettings(paths=120, batch=30, t_final=0.4, seed=4)
     whole = verify_population(ex1, [ex1.paper_gains, SAFE], s)
@@ -327,6 +328,7 @@ def two_ranks(tmp_path_factory):
 
 
 @pytest.mark.parametrize("case", ["population", "early_stop", "one"])
+@pytest.mark.slow
 def test_two_ranks_give_the_single_process_reports(two_ranks, case):
     ref = _reference(case)
     assert [o["world"] for o in two_ranks] == [2, 2] and [o["rank"] for o in two_ranks] == [0, 1]
@@ -440,6 +442,7 @@ def _gains_file(tmp_path: Path) -> Path:
 FAULT_ARGS = "--preset paper-example-1 --horizon 0.2 --paths 80 --batch 20 --no-compile --no-progress"
 
 
+@pytest.mark.slow
 def test_a_hung_rank_gives_a_clear_error_within_the_timeout(tmp_path):
     args = f"{_gains_file(tmp_path)} {FAULT_ARGS}"
     t0 = time.monotonic()
@@ -451,6 +454,7 @@ def test_a_hung_rank_gives_a_clear_error_within_the_timeout(tmp_path):
     assert time.monotonic() - t0 < LAUNCH_TIMEOUT  # rank 0 gave up after 8 s, not after the hung rank's hour
 
 
+@pytest.mark.slow
 def test_a_killed_rank_gives_a_clear_error_and_a_rerun_continues_from_the_ledger(tmp_path, ex1):
     """Rank 1 dies mid-job: rank 0 stops with one clear error; the same command again ends with
     the result of an uninterrupted run, simulating only the batches the ledger lacks."""
@@ -481,6 +485,7 @@ def _torchrun(tmp_path: Path, code: str, *, max_restarts: int = 0, **extra: str)
                           env=_env(**extra), capture_output=True, text=True, timeout=LAUNCH_TIMEOUT, check=False)
 
 
+@pytest.mark.slow
 def test_torchrun_max_restarts_continues_cfc_verify_from_its_ledger(tmp_path, ex1):
     """Rank 1 dies on the first try; torchrun starts both ranks again, which continue from the ledger."""
     ledger, out = tmp_path / "ledger.jsonl", tmp_path / "out.json"
@@ -513,6 +518,7 @@ def test_torchrun_max_restarts_resumes_cfc_tune(tmp_path):
 CLI_MAIN = "import sys; from tuning.cli import verify_main; sys.exit(verify_main())"
 
 
+@pytest.mark.slow
 def test_torchrun_cfc_verify_equals_one_process(tmp_path):
     gains = _gains_file(tmp_path)
     args = [str(gains), "--preset", "paper-example-1", "--horizon", "0.2", "--paths", "100", "--batch", "25",

@@ -172,10 +172,10 @@ def _indented_command(text: str, marker: str) -> str:
 
 
 def _output_files(text: str) -> list[tuple[str, bool]]:
-    """(file pattern, only with --plots) per row of the table under "## Output files of cfc-tune"."""
+    """(file pattern, a figure that --no-plots leaves out) per row of the table under "## Output files of cfc-tune"."""
     section = text.split("## Output files of cfc-tune", 1)[1].split("\n## ", 1)[0]
     rows = re.findall(r"^\| `([^`]+)` \| (.*)\|$", section, flags=re.MULTILINE)
-    return [(name, desc.startswith("with `--plots`")) for name, desc in rows]
+    return [(name, desc.startswith("unless `--no-plots`")) for name, desc in rows]
 
 
 @pytest.mark.slow  # a whole cfc-tune run, eager: about 30 s on one core

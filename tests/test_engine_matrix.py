@@ -98,6 +98,7 @@ def test_a_float32_population_of_three():
     pytest.param(1, C.FirstOrderFilter(tau=0.02), {"c": [3.0, 2.0], "a": [2.0, 1.5], "gamma": [1.0, 1.0],
                                                    "sigma": [0.1, 0.2], "zeta": 20.0}, marks=pytest.mark.slow),
 ], ids=["n2-r2-implicit-P2", "n2-r1-first-order"])
+@pytest.mark.slow
 def test_values_and_gradients_on_a_two_state_plant(r, command_filter, values):
     sc = _scenario_n2(r, command_filter)
     kw = {"t_final": 0.15, "n_paths": 4, "seed": 21, "record_every": None}

@@ -53,6 +53,7 @@ def test_forward_values_agree(scenario):
     assert torch.equal(fast.violated, plain.violated) and torch.equal(fast.failed, plain.failed)
 
 
+@pytest.mark.slow
 def test_gradients_agree(scenario):
     kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, seed=4, record_every=None)
     grads = []

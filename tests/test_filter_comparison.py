@@ -63,6 +63,7 @@ def test_variants(ex1):
     assert lnc.initial.r.tolist() == [0.0] * 3
 
 
+@pytest.mark.slow
 def test_example_tables_match_direct_simulation(tmp_path, capsys, ex1):
     pytest.importorskip("matplotlib")
     mod = _load()

@@ -106,6 +106,7 @@ def _sensitivity(fn, flat, sizes):
     return [float(part.abs().max()) for part in torch.split(g, sizes)]
 
 
+@pytest.mark.slow
 def test_rollout_gradcheck_first_order_filter_fast_mode(ex1):
     """Fast mode checks a random projection u^T J v of the full Jacobian (a finite-difference
     pair and a backward pass instead of a pair per input entry); the full check is marked slow."""
@@ -117,6 +118,7 @@ def test_rollout_gradcheck_first_order_filter_fast_mode(ex1):
     assert _gradcheck_seeded(fn, (flat,), fast_mode=True)
 
 
+@pytest.mark.slow
 def test_rollout_gradcheck_levant_filter_fast_mode(ex1):
     fn, flat, sizes = _levant_case(ex1)
     sens = _sensitivity(fn, flat, sizes)

@@ -138,6 +138,7 @@ def test_prefetch_closed_midway_keeps_the_sequence():
     assert torch.equal(torch.cat([first, rest]), _reference(3 * BLOCK + 3, 3, 1, seed=5))
 
 
+@pytest.mark.slow
 def test_simulate_seeded_over_several_blocks_uses_the_stream():
     # simulate draws its seeded noise block by block, the next one in a background thread.
     import cfc_torch as C

@@ -151,11 +151,11 @@ touch "$out/trajectories.png" "$out/history.png"
 """
 
 
-def test_main_sh_asks_for_the_figures_and_prints_the_trajectories_path(tmp_path):
+def test_main_sh_leaves_the_figures_on_and_prints_the_trajectories_path(tmp_path):
     repo, res = _main_sh(tmp_path, WRITES_FIGURES, old_figure=True)
     assert res.returncode == 0, res.stderr
     args = (repo / "args.txt").read_text().split()
-    assert "--plots" in args and args[-2:] == ["--seed", "3"] and args[args.index("--out") + 1] == "out"
+    assert "--no-plots" not in args and "--reference" in args and args[-2:] == ["--seed", "3"] and args[args.index("--out") + 1] == "out"
     assert res.stdout.strip().splitlines()[-1] == "trajectories figure: out/trajectories.png"
     assert not list((repo / "out").glob(".started*"))
 

@@ -22,6 +22,7 @@ def _load():
     return mod
 
 
+@pytest.mark.slow
 def test_figures_are_six_real_images_and_the_metrics_match_simulate(tmp_path, capsys, ex1):
     pytest.importorskip("matplotlib")
     import matplotlib.image as mpimg

@@ -1,7 +1,8 @@
 """The README is short, its library example runs, and its headline table is the shipped result's.
 
 `python tests/test_readme.py` prints the headline block as the README must carry it (rendered
-from examples/results/paper_example_1_tuned.json), to paste after a new main run.
+from examples/results/paper_example_1_tuned.json), and docs/model.md's table of the tuned
+controller structures, to paste after a new main run.
 """
 
 from __future__ import annotations
@@ -80,6 +81,65 @@ def headline_table(shipped: dict) -> str:
     lines += ["| " + name + " | " + " | ".join(fmt(reps[k]) for k in columns) + " |" for name, fmt in rows]
     lines += ["", f"Tuned gains ({shipped['selected']}): {_gains_line(shipped['gains'])}."]
     return "\n".join(lines)
+
+
+#: The tuned designs of example 1 that docs/model.md compares, by controller structure.
+VARIANT_FILES = {
+    "paper's structure": "paper_example_1_tuned.json",
+    "integral action": "paper_example_1_integral_tuned.json",
+    "weight-vector approximator": "paper_example_1_weight_vector_tuned.json",
+    "disturbance observer": "paper_example_1_observer_tuned.json",
+}
+
+
+def _rerun(r: dict) -> float:
+    """A report's P(a fresh re-run passes), from its counts where the report predates the field."""
+    import cfc_torch
+
+    if "rerun_pass_probability" in r:
+        return r["rerun_pass_probability"]
+    return cfc_torch.pass_probability(r["violations"], r["paths"], r["paths"], r["level"], r["confidence"])
+
+
+def variant_table() -> str:
+    """docs/model.md's table of the tuned controller structures, each from its shipped run's verification."""
+    lines = ["| structure (shipped file) | rms_e_late | mean e / sd e, late | violating paths | 95 % upper bound "
+             "| P(a fresh re-run passes) | rms u |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, file in VARIANT_FILES.items():
+        r = json.loads((ROOT / "examples" / "results" / file).read_text(encoding="utf-8"))["verification"]
+        m = r["metrics"]
+        lines.append(f"| {name} (`{file}`) | {m['rms_e_late']:.3f} | {m['mean_e_late']:+.3f} / {m['sd_e_late']:.3f} "
+                     f"| {r['violations']:,} / {r['paths']:,} | {_bound(r['upper'])} | {_rerun(r):.2f} "
+                     f"| {m['rms_u']:.1f} |")
+    return "\n".join(lines)
+
+
+BIAS_JSON = ROOT / "docs" / "figures" / "tracking_bias.json"
+
+
+def bias_table() -> str:
+    """docs/model.md's table of the late tracking error's bias, from examples/tracking_bias.py's JSON."""
+    data = json.loads(BIAS_JSON.read_text(encoding="utf-8"))
+    lines = [f"| design ({data['paths']:,} paths, seed {data['seed']}) | mean e | sd e | rms_e_late | bias² / mean square "
+             "| violating |", "|---|---:|---:|---:|---:|---:|"]
+    for name, r in data["rows"].items():
+        lines.append(f"| {name} | {r['mean_e_late']:+.3f} | {r['sd_e_late']:.3f} | {r['rms_e_late']:.3f} "
+                     f"| {r['bias_share']:.2f} | {r['violations']:,} / {r['paths']:,} |")
+    return "\n".join(lines)
+
+
+def test_model_doc_bias_table_is_the_measured_one():
+    block = bias_table()
+    assert block in (ROOT / "docs" / "model.md").read_text(encoding="utf-8"), (
+        "docs/model.md's bias table differs from docs/figures/tracking_bias.json; paste the output of "
+        "`python tests/test_readme.py`:\n" + block)
+
+
+def test_model_doc_variant_table_is_the_shipped_results():
+    block = variant_table()
+    assert block in (ROOT / "docs" / "model.md").read_text(encoding="utf-8"), (
+        "docs/model.md's table of controller structures differs from the shipped results; paste the output of "
+        "`python tests/test_readme.py`:\n" + block)
 
 
 def test_readme_is_at_most_10000_bytes():
@@ -216,3 +276,7 @@ def test_cli_doc_toml_example_parses():
 
 if __name__ == "__main__":
     print(headline_table(json.loads(SHIPPED.read_text(encoding="utf-8"))))
+    print("\ndocs/model.md, the tuned controller structures:\n")
+    print(variant_table())
+    print("\ndocs/model.md, the bias of the paper's structure:\n")
+    print(bias_table())

@@ -145,6 +145,7 @@ def test_format0_checkpoints_load(name):
         assert st.final.history[-1].iteration == 3
 
 
+@pytest.mark.slow
 def test_a_format0_checkpoint_resumes(tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()

@@ -169,3 +169,16 @@ def test_metrics_have_one_type_per_method(ex1):
         old = pop.metrics()
     assert old == per_pop
     assert (one.population, pop.population) == (None, 2)
+
+
+def test_metrics_print_as_a_short_rounded_table_and_keep_the_numbers():
+    sc = C.presets.paper_example_1()
+    res = C.simulate(sc, sc.paper_gains, t_final=0.1, n_paths=4, seed=0, compile=False, record_every=None)
+    m = res.metrics()
+    d = m.to_dict()
+    assert type(d) is dict and d == dict(m) and isinstance(m, C.Metrics)
+    lines = str(m).splitlines()
+    assert [ln.split()[0] for ln in lines] == list(d)  # one metric per line, in order
+    rms = next(ln for ln in lines if ln.startswith("rms_e "))
+    assert rms.split()[1] == f"{d['rms_e']:.4g}" and len(rms.split()[1]) <= 8  # rounded, the dict keeps all digits
+    assert repr(m) == str(m) and max(map(len, lines)) <= 80

@@ -29,6 +29,7 @@ def _designs(ex1):
 @pytest.mark.parametrize("name", ["ex1 tight kc_3, paper gains", "ex1 tight kc_3, c = [3.6, 2, 2]",
                                   "ex2 amended, paper gains"])
 @pytest.mark.parametrize("seed", [11])
+@pytest.mark.slow
 def test_screened_fates_equal_float64(ex1, name, seed):
     sc, g = _designs(ex1)[name]
     kw = dict(t_final=T, dt=DT, record_every=None)
@@ -42,6 +43,7 @@ def test_screened_fates_equal_float64(ex1, name, seed):
     torch.testing.assert_close(worst_ratio(screened), worst_ratio(exact), rtol=0, atol=SCREEN_MARGIN)
 
 
+@pytest.mark.slow
 def test_a_population_screens_the_union_of_its_flagged_paths(ex1):
     sc = _designs(ex1)["ex1 tight kc_3, paper gains"][0]
     pop = C.Gains.stack([ex1.paper_gains, dataclasses.replace(ex1.paper_gains, c=[1.6] * 3)])
@@ -64,6 +66,7 @@ def test_only_the_band_near_the_bounds_and_failures_are_rerun(ex1):
     assert len(flagged_paths(r32, 0.01)) <= len(idx)  # a narrower band re-runs fewer paths
 
 
+@pytest.mark.slow
 def test_verification_counts_equal_exact_and_say_how_they_were_made(ex1):
     sc, g = _designs(ex1)["ex1 tight kc_3, c = [3.6, 2, 2]"]
     base = dict(paths=200, batch=100, t_final=T, dt=DT, seed=4)

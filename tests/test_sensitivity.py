@@ -62,6 +62,7 @@ def smooth_report():
     return sc, S.sensitivity(sc, ex1.paper_gains, SMOOTH)
 
 
+@pytest.mark.slow
 def test_autodiff_and_central_difference_agree_on_a_smooth_loop(smooth_report):
     # The first-order filter has no sign() switching: every pathwise gradient must match the
     # central difference on the same noise (the remaining kinks, dead zone and running maxima,
@@ -109,6 +110,7 @@ def _run_cli(tmp_path, *extra):
     return rc, out
 
 
+@pytest.mark.slow
 def test_cli_table_matches_its_json_and_the_plot_is_written(tmp_path, capsys):
     rc, out = _run_cli(tmp_path, "--plot", str(tmp_path / "sens.png"))
     assert rc == 0
@@ -223,6 +225,7 @@ def test_docs_show_the_shipped_reports():
         assert (ROOT / "docs" / "figures" / f"sensitivity_{name}.png").stat().st_size > 20_000
 
 
+@pytest.mark.slow
 def test_the_designs_own_barrier_bounds_are_simulated_and_are_parameters(ex1):
     """A design that carries kb runs with its bounds (not the scenario's), and kb_i's log-scale is a
     parameter whose pathwise gradient matches the central difference."""
@@ -270,6 +273,7 @@ def _integral_action_case(tmp_path, controller=True):
     return cfg, path
 
 
+@pytest.mark.slow
 def test_integral_action_gains_run_in_their_structure_with_a_k_I_row(tmp_path, capsys):
     cfg, gains = _integral_action_case(tmp_path)
     out = tmp_path / "sens.json"

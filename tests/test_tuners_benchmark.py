@@ -121,6 +121,7 @@ def test_tuner_reports_the_path_steps_it_simulated(ex1, space, simulated, early_
     assert run.curve[-1][1] == (chosen["score"] if run.passed_check else None)
 
 
+@pytest.mark.slow
 def test_tuner_budget_counts_the_frontier_checks(ex1, simulated):
     # The start passes and one huge step fails (as in test_tuning_optimise): two bisection checks
     # follow the loop, and the spend, the checks and the curve include them.
@@ -302,6 +303,7 @@ def _check_benchmark(data: dict, table: str, methods: list[str], seeds: list[int
         assert row[3] == str(r["verification"]["violations"])
 
 
+@pytest.mark.slow
 def test_benchmark_runs_gradient_and_random_on_one_budget(tmp_path, simulated):
     data, table = _run_bench(tmp_path, "--methods", "gradient,random", "--seeds", "0,1")
     _check_benchmark(data, table, ["gradient", "random"], [0, 1])

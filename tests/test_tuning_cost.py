@@ -94,6 +94,7 @@ def test_cost_refuses_a_result_simulated_with_another_barrier_onset(ex1):
         cost(res, CostWeights(barrier_onset=0.8))
 
 
+@pytest.mark.slow
 def test_gradient_with_barrier_bounds_in_the_design_space(ex1):
     # kb's scales are differentiated like the gains: autodiff against a CRN central difference.
     from tuning.params import barrier_limits

@@ -16,6 +16,7 @@ def _load(name):
     return mod
 
 
+@pytest.mark.slow
 def test_custom_plant_example(capsys):
     mod = _load("custom_plant")
     assert mod.main(["--iterations", "2", "--paths", "4", "--horizon", "0.2", "--verify-paths", "8"]) == 0
@@ -31,7 +32,7 @@ def test_compare_gains_example(tmp_path, capsys):
     tuned.write_text(json.dumps({"gains": safe, "command": "test", "history": [
         {"iteration": 1, "cost": 1.0, "violation_fraction": 0.5, "grad_norm": 2.0},
         {"iteration": 2, "cost": 0.5, "violation_fraction": 0.1, "grad_norm": 1.0, "check_passed": True,
-         "check_score": 0.4}]}))
+         "check_violations": 0, "check_paths": 8, "check_score": 0.4, "check_rms_e_late": 0.3, "check_peak": 0.8}]}))
     rc = mod.main(["--tuned", str(tuned), "--paths", "4", "--horizon", "0.2", "--plot-paths", "1",
                    "--out", str(tmp_path / "fig")])
     assert rc == 0
@@ -41,6 +42,7 @@ def test_compare_gains_example(tmp_path, capsys):
     assert mod.main(["--tuned", str(tmp_path / "missing.json")]) == 2
 
 
+@pytest.mark.slow
 def test_frontier_example(tmp_path, capsys):
     mod = _load("frontier")
     out = tmp_path / "rows.json"

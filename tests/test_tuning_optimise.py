@@ -23,6 +23,7 @@ def _cost_at(sc, gains, settings, seed_index=0):
     return float(cost(res).total)
 
 
+@pytest.mark.slow
 def test_tiny_tune_lowers_the_cost(ex1):
     space = GainSpace(start=ex1.paper_gains, n=3, tune="c,zeta")
     s = TunerSettings(iterations=3, paths=8, horizon=0.25, noise="fixed", lr=0.2, check_every=0, check_paths=4,
@@ -46,6 +47,7 @@ def _settings(**kw):
     return TunerSettings(**base)
 
 
+@pytest.mark.slow
 def test_resume_after_interruption_gives_the_same_result(ex1):
     space = GainSpace(start=ex1.paper_gains, n=3)
     vs = VerificationSettings(t_final=0.1, batch=4)
@@ -133,6 +135,7 @@ def test_zeta_gradient_comes_from_crn_central_differences(ex1):
     assert none.history[0]["grad_norm"] != rec["grad_norm"]
 
 
+@pytest.mark.slow
 def test_failed_checks_widen_the_safety_margin(ex1):
     space = GainSpace(start=HOT, n=3, tune="c")
     s = _settings(iterations=2, horizon=0.3, check_every=1, zeroth_order=(), margin_step=0.1, margin_floor=0.65)
@@ -170,6 +173,7 @@ def cfc_torch_report(sc):
     return verify(sc, SAFE, VerificationSettings(paths=4, batch=4, t_final=0.05))
 
 
+@pytest.mark.slow
 def test_a_failed_check_backtracks_to_the_best_passing_iterate(ex1):
     # From a passing start, one huge step makes c aggressive enough to break kc_3 on the check
     # paths; the tuner then returns to the start with fresh optimiser moments and half the step.
@@ -189,6 +193,7 @@ def test_a_failed_check_backtracks_to_the_best_passing_iterate(ex1):
     assert abs(h[1]["c_1"] - start_c) < abs(off.history[1]["c_1"] - start_c)
 
 
+@pytest.mark.slow
 def test_risk_constraint_follows_the_checks(ex1):
     # From gains that break kc_3 every check fails: ρ̄ is set below the minibatch CVaR since the
     # last check (minus target_step), μ doubles, and from the second check on λ moves by
@@ -249,6 +254,7 @@ def test_risk_constraint_is_validated():
         RiskConstraint(target=0.1)  # below target_floor
 
 
+@pytest.mark.slow
 def test_frontier_bisection_between_the_passing_and_the_failed_iterate(ex1):
     # The start passes, the one huge step fails: the bracket is [start, iteration 1], and three
     # checks bisect it in θ, each midpoint moving the end its check says.
@@ -286,6 +292,7 @@ def test_frontier_bisection_between_the_passing_and_the_failed_iterate(ex1):
     assert again.source == res.source and torch.equal(again.state.best.theta, st.best.theta)
 
 
+@pytest.mark.slow
 def test_no_frontier_bisection_without_a_bracket(ex1):
     # every check passes (tiny steps): nothing failed, so there is no unsafe end to bisect towards
     space = GainSpace(start=SAFE, n=3, tune="c")

@@ -86,6 +86,7 @@ def test_verified_only_when_the_bound_is_below_the_level(ex1):
     assert not strict.verified and "2995" in strict.reason
 
 
+@pytest.mark.slow
 def test_early_stop(ex1):
     # The paper's gains violate on many paths: once the bound cannot reach the level, stop.
     s = VerificationSettings(paths=300, batch=20, t_final=2.0, early_stop=True, seed=1)
@@ -94,6 +95,7 @@ def test_early_stop(ex1):
     assert rep.early_stopped and rep.paths < 300
 
 
+@pytest.mark.slow
 def test_infeasible_scenario_is_refused_unless_overridden(ex2):
     s = VerificationSettings(paths=2, batch=2, t_final=2.4)  # kc_3 = 2 + 2 sin 2t reaches 0 at 3π/4 = 2.36 s
     with pytest.raises(cfc_torch.InfeasibleScenarioError, match="kc_3"):
@@ -176,6 +178,7 @@ def test_report_tail_and_worst_ratios(ex1):
     assert small.tail_probability is None  # too few paths to extrapolate
 
 
+@pytest.mark.slow
 def test_tracking_metrics_exclude_failed_paths(ex2):
     # Printed example 2: every path crosses a barrier within ~5 s; the tracking means are over the
     # paths that did not fail (none here): None, not the 0 of integrals that stopped early.
@@ -190,6 +193,7 @@ def test_tracking_metrics_exclude_failed_paths(ex2):
     assert mixed.metrics["rms_e"] == pytest.approx(float((res.int_e2[ok].mean() / 0.06) ** 0.5), rel=1e-12)
 
 
+@pytest.mark.slow
 def test_report_tail_is_the_plain_fraction_when_most_paths_violate(ex1):
     # The paper's gains break kc_3 on most paths within 3 s: more than k = n/25 violating paths,
     # so the estimate is their fraction over all paths (not over the k + 1 largest kept).

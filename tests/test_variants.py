@@ -184,6 +184,7 @@ def test_short_rollout_gradcheck(ex1, name):
     pytest.param("weight-vector", 3000, 16, marks=pytest.mark.slow),
     pytest.param("disturbance-observer", 3000, 16, marks=pytest.mark.slow),
 ])
+@pytest.mark.slow
 def test_directional_derivative_matches_crn_finite_difference(ex1, name, steps, paths):
     """d/dh of the tracking cost along the variant's parameter, autodiff against a central
     difference on the same noise (common random numbers) over 1 s (fast suite) to 5 s (slow)."""

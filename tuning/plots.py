@@ -390,8 +390,8 @@ def plot_comparison_errors(t, errors: Mapping[str, Any], path: str | os.PathLike
         for k, (label, e) in enumerate(series.items()):
             _band(ax, t, e, colours[k], label, sample)
         ax.set_title(panel, fontsize=9)
-        ax.set_ylabel("e = x_1 - x_d")
-    axes[0, 0].legend(fontsize=7, ncol=2, loc="upper right")
+        ax.set_ylabel("e = x_1 - x_d [-]")
+        ax.legend(fontsize=7, ncol=2, loc="upper right")  # each panel its own: colours follow the panel's order
     axes[-1, 0].set_xlabel("t [s]")
     fig.suptitle(title, fontsize=10)
     _save(fig, path)

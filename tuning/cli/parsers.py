@@ -53,7 +53,9 @@ def scenario_args(p: argparse.ArgumentParser, seed_help: str = "run seed; the no
 
 def tune_parser() -> argparse.ArgumentParser:
     p = Parser(prog="cfc-tune", description="Autotune the controller gains on a scenario, verify them on held-out "
-               "noise and print a table of tuned against paper gains.")
+               "noise and print a table of tuned against paper gains.",
+               epilog="exit codes: 0 verified, 3 not verified, 2 bad input (error: ... on stderr, before any long "
+               "work), 130 interrupted (Ctrl-C; --resume continues), 1 a rank failed under torchrun. See docs/cli.md.")
     scenario_args(p)
     p.add_argument("--out", type=Path, required=True,
                    help="output folder (gains.json, history.csv, report.txt, checkpoint.pt)")
@@ -73,7 +75,7 @@ def tune_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", action="append", metavar="NAME=FILE",
                    help="a gains file to run beside the tuned and paper gains in the final table, on the same "
                    "held-out noise and in its own controller structure (e.g. a variant's shipped design); repeatable")
-    p.add_argument("--c-min", type=float, help="floor of c (default 1.5, SPEC §3.3)")
+    p.add_argument("--c-min", type=float, help="floor of c (default 1.5: the stability argument asks c_i > 3/2, docs/model.md)")
     p.add_argument("--box", action="append", metavar="NAME=LO,HI", help="search box of a gain minus its floor, "
                    "e.g. --box kb=0.1,4 (the kb scale); repeatable; over the config's [box]")
     p.add_argument("--kb-edge", type=float, help="with --tune ...,kb: the fraction of the sampled loop's stability "
@@ -83,10 +85,12 @@ def tune_parser() -> argparse.ArgumentParser:
     g.add_argument("--paths", type=int, help="paths per minibatch (default 256)")
     g.add_argument("--tune-horizon", type=float, help="horizon of the minibatches (default 10 s, at most --horizon)")
     g.add_argument("--lr", type=float, help="learning rate in log-gain units (default 0.1)")
-    g.add_argument("--optimizer", choices=("adam", "sgd"))
+    g.add_argument("--optimizer", choices=("adam", "sgd"), help="the gradient step: Adam (default) or SGD "
+                   "with momentum 0.9")
     g.add_argument("--adam-eps", type=float, help="Adam's epsilon: about the size of the gradient entries that "
                    "matter keeps the others near the start (default 1e-8; docs/guide.md)")
-    g.add_argument("--lr-schedule", choices=("cosine", "constant"))
+    g.add_argument("--lr-schedule", choices=("cosine", "constant"), help="learning rate over the iterations: "
+                   "cosine decay from --lr to 0.3 x --lr (default) or constant")
     g.add_argument("--noise", choices=("fresh", "fixed"), help="fresh minibatch noise every iteration, or fixed")
     g.add_argument("--dtype", choices=("float32", "float64"), help="minibatch precision (default float32)")
     g.add_argument("--grad-clip", type=float, help="clip each gradient entry to +-this (default 1)")
