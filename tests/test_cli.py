@@ -60,6 +60,7 @@ def test_tune_happy_path(tmp_path, capsys):
     assert rc == 3
 
 
+@pytest.mark.slow  # 35 s; the choice itself: tests/test_tuning_select.py (fast)
 def test_start_choice(tmp_path, capsys):
     # Default --start auto: the paper gains and their gentle variant (c_i = c_min + 0.1) are checked
     # on the check batch and the tuner starts from the better; the choice is recorded.

@@ -48,7 +48,8 @@ def test_every_shipped_result_reads_into_records_and_back(path):
     if isinstance(data, dict) and "history" in data:
         art = RunArtifact.from_dict(data)
         assert _same(art.to_dict(), data)  # the whole file, byte for byte as JSON
-        assert art.format == 0 and "format" not in art.to_dict()  # written before formats were numbered
+        # a file written before formats were numbered reads as format 0 and is written back without one
+        assert art.format == data.get("format", 0) and ("format" in art.to_dict()) == ("format" in data)
         for raw, rec in zip(data["history"], art.history, strict=True):
             back = IterationRecord.from_dict(raw)
             assert back == rec and _same(back.to_dict(), raw)
@@ -79,8 +80,10 @@ def test_every_shipped_result_reads_into_records_and_back(path):
 
 
 def test_shipped_results_have_run_artifacts():
-    # the parametrised test above reads these as RunArtifacts; make sure it has some to read
-    assert sum(1 for p in RESULTS if "history" in json.loads(p.read_text())) >= 5
+    # the parametrised test above reads these as RunArtifacts; make sure it has some to read, of
+    # both formats
+    formats = [json.loads(p.read_text()).get("format", 0) for p in RESULTS if "history" in json.loads(p.read_text())]
+    assert len(formats) >= 5 and {0, ARTIFACT_FORMAT} <= set(formats)
 
 
 def test_sources_and_stop_reasons_are_typed():

@@ -67,3 +67,20 @@ def test_fixed_sequence_keeps_the_family_wise_error_at_the_level():
     se = np.sqrt(alpha * (1 - alpha) / trials)
     assert errors / trials <= alpha + 3 * se
     assert errors_second_look / trials > alpha + 5 * se
+
+
+def test_choose_start_takes_the_gentle_gains_when_the_papers_violate(ex1):
+    # The start choice of cfc-tune (--start auto) on one check batch: the paper's gains violate on
+    # a few of 200 paths within 1.5 s, their gentle variant (every c_i = 1.6) on none, so the
+    # gentle one is chosen. The command line's record of the choice
+    # is tested in tests/test_cli.py::test_start_choice (slow).
+    from tuning.checks import choose_start
+    from tuning.params import gentle_start
+    from tuning.settings import TunerSettings
+
+    cands = {"paper": ex1.paper_gains, "gentle": gentle_start(ex1.paper_gains, 3)}
+    s = TunerSettings(check_paths=200, compile=False)
+    vs = VerificationSettings(t_final=1.5, batch=200, compile=False)
+    name, entries = choose_start(ex1, cands, settings=s, verification=vs)
+    assert name == "gentle" and entries["paper"].violations > 0 == entries["gentle"].violations
+    assert entries["paper"].paths == entries["gentle"].paths == 200
