@@ -198,7 +198,11 @@ def test_directional_derivative_matches_crn_finite_difference(ex1, name, steps, 
 
     (g,) = torch.autograd.grad(J(p), [p])
     d = torch.ones_like(p) / math.sqrt(p.numel())
-    h = 1e-4 * float(p.detach().abs().max())
+    # The paper's filter switches (sign terms): the longer the rollout, the likelier a central
+    # difference of step h straddles a switching instant on some path, where it measures the jump
+    # and not the derivative. Over 5 s at h = 1e-4·|p| one does (the difference is 6 % off; at
+    # 1e-3 and at 1e-6 it agrees to 2e-3 and 4e-6), so the long cases take the smaller step.
+    h = (1e-4 if steps <= 1000 else 1e-6) * float(p.detach().abs().max())
     with torch.no_grad():
         fd = (J(p.detach() + h * d) - J(p.detach() - h * d)) / (2 * h)
     ad = float((g * d).sum())
