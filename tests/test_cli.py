@@ -562,3 +562,27 @@ def test_help_stands_alone(which):
     assert not re.findall(r"SPEC|NUMERICS|\w+\.py\b", text)
     assert all(a.help for a in parser._actions), [a.option_strings for a in parser._actions if not a.help]
     assert "exit codes:" in text and "2 bad input" in text and "130 interrupted" in text
+
+
+def test_the_heartbeat_says_compiling_only_until_the_first_step():
+    # "... verification: ... (compiling first): 30 s so far" while the first batch compiles; once a
+    # step has run the line drops "(compiling first)" and keeps the phase's clock.
+    import io
+    import time
+
+    from tuning.cli.progress import COMPILING_FIRST, Console, Heartbeat
+
+    out = io.StringIO()
+    beat = Heartbeat(Console(out), interval=0.05)
+    try:
+        beat.doing("verification: 4 designs on 12000 paths" + COMPILING_FIRST)
+        time.sleep(1.3)
+        before = out.getvalue().splitlines()
+        beat.compiled()
+        time.sleep(1.3)
+        after = out.getvalue().splitlines()[len(before):]
+    finally:
+        beat.stop()
+    assert before and all(COMPILING_FIRST.strip() in ln for ln in before)
+    assert after and all("compiling" not in ln and "verification: 4 designs" in ln for ln in after)
+    assert int(after[-1].rsplit(": ", 1)[1].split()[0]) >= 2  # the clock was not reset at compiled()

@@ -133,6 +133,10 @@ class Heartbeat:
     def doing(self, text: str) -> None:
         self._what, self._since = text, time.perf_counter()
 
+    def compiled(self) -> None:
+        """The first step of the phase has run: its compiling is over (the clock keeps running)."""
+        self._what = self._what.removesuffix(COMPILING_FIRST)
+
     def _run(self) -> None:
         while not self._stop.wait(1.0):
             now = time.perf_counter()
@@ -142,6 +146,10 @@ class Heartbeat:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
+
+
+#: What the heartbeat adds to a phase that compiles before its first step.
+COMPILING_FIRST = " (compiling first)"
 
 
 def phase_line(note: PhaseNote) -> str:

@@ -26,7 +26,7 @@ from ..settings import minibatch_horizon
 from .exits import fail, interrupted
 from .parsers import RESUME_MODES, as_request, tune_parser
 from .preflight import check_out, check_threads
-from .progress import Console, Heartbeat, Progress, phase_line
+from .progress import COMPILING_FIRST, Console, Heartbeat, Progress, phase_line
 
 __all__ = ["tune_main"]
 
@@ -155,7 +155,7 @@ class _Bars:
     def note(self, note: PhaseNote) -> None:
         """A phase about to start (a line), or a step within one (the heartbeat's words)."""
         if self.heartbeat is not None:
-            self.heartbeat.doing(f"{note.phase}: {note.doing}" + (" (compiling first)" if note.compiling else ""))
+            self.heartbeat.doing(f"{note.phase}: {note.doing}" + (COMPILING_FIRST if note.compiling else ""))
         if note.inner:
             return
         self.compiling[note.phase] = note.compiling
@@ -168,6 +168,8 @@ class _Bars:
         info = (f"cost {record.cost:.4g} viol {record.violation_fraction:.3f} "
                 f"best passing check {'-' if best is None else f'{best:.4g}'}")
         self.bar.update(record.iteration, info)
+        if self.heartbeat is not None:
+            self.heartbeat.compiled()
 
     def phase(self, name: str, done: int, total: int) -> None:
         if name not in self.phases:
@@ -175,6 +177,8 @@ class _Bars:
             self.phases[name] = Progress(total, label=name, enabled=self.enabled, console=self.console,
                                          compiling=self.compiling.get(name, False))
         self.phases[name].update(done)
+        if done > 0 and self.heartbeat is not None:
+            self.heartbeat.compiled()
 
     def end_phases(self) -> None:
         self.bar.close()
