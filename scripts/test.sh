@@ -9,5 +9,5 @@ workers=${PYTEST_WORKERS:-auto}
 if [ "$workers" = 1 ]; then
   python3 -m pytest -q "$@"
 else
-  python3 -m pytest -q -n "$workers" "$@"
+  python3 -m pytest -q -n "$workers" --dist worksteal "$@"
 fi

@@ -346,6 +346,7 @@ def test_two_ranks_give_the_single_process_reports(two_ranks, case):
         assert ref[0]["bridge_expected_extra"] is not None
 
 
+@pytest.mark.slow  # the two-rank launch behind `two_ranks`: about 30 s
 def test_weighted_gradient_mean_equals_the_union_batch(two_ranks, ex1):
     assert [o["slice"] for o in two_ranks] == [[0, 4], [4, 7]]
     eps = cfc_torch.noise.make_noise(50, 7, 1, seed=11, dtype=torch.float64)
@@ -370,6 +371,7 @@ def test_weighted_gradient_mean_equals_the_union_batch(two_ranks, ex1):
         assert got == pytest.approx(th.tolist(), rel=1e-12, abs=0)
 
 
+@pytest.mark.slow  # the two-rank launch behind `two_ranks`
 def test_tuner_steps_on_two_ranks_equal_one_process_with_the_union_batch(two_ranks):
     """tune under torchrun splits each minibatch (and ζ's probes) over the ranks: the iterates
     and losses equal one process's on the whole batch, to float64 rounding, bit-identical on the ranks."""
@@ -383,6 +385,7 @@ def test_tuner_steps_on_two_ranks_equal_one_process_with_the_union_batch(two_ran
         assert theta == pytest.approx(theta1, rel=1e-9, abs=1e-12) and loss == pytest.approx(loss1, rel=1e-9)
 
 
+@pytest.mark.slow  # the two-rank launch behind `two_ranks`
 def test_random_search_on_two_ranks_equals_one_process(two_ranks):
     """Each rank screens its own candidate groups; the gathered screening, checks and pick are one process's."""
     ns: dict = {}

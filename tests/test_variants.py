@@ -163,7 +163,8 @@ def _rollout_fn(sc, name, eps, steps):
     return fn, torch.tensor(params[field], dtype=F64, requires_grad=True)
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
+@pytest.mark.parametrize("name", [n if n != "weight-vector" else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in VARIANTS])  # weight-vector: 21 weights, 10 s
 def test_short_rollout_gradcheck(ex1, name):
     sc = ex1.with_controller(variant=VARIANTS[name][0])
     steps = 40
@@ -237,6 +238,7 @@ def _check_fast_path(ex1, name):
         torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-12)
 
 
+@pytest.mark.slow  # compiles the variant's step: 9 s
 def test_fast_path_equals_eager_integral_action(ex1):
     _check_fast_path(ex1, "integral-action")
 
