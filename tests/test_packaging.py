@@ -166,3 +166,14 @@ def test_main_sh_keeps_cfc_tunes_exit_code_and_names_no_stale_figure(tmp_path):
     assert not list((repo / "out").glob(".started*"))
     repo, res = _main_sh(tmp_path / "again", WRITES_FIGURES + "exit 2\n")
     assert res.returncode == 2 and res.stdout.strip().splitlines()[-1] == "trajectories figure: out/trajectories.png"
+
+
+@pytest.mark.slow  # runs pip install -e once (about 20 s)
+def test_setup_sh_says_what_it_installs_and_skips_an_unchanged_install():
+    # The second call finds the editable install of this checkout with the same pyproject.toml
+    # and does nothing; what it did or skipped is said on stdout.
+    first = subprocess.run(["bash", "scripts/setup.sh"], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "setup:" in first.stdout
+    again = subprocess.run(["bash", "scripts/setup.sh"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "nothing to do" in again.stdout and "pip install" not in again.stdout
