@@ -122,7 +122,7 @@ from .seeds import SeedError, role_range
 from .settings import RiskConstraint, TunerSettings
 from .verify import VerificationSettings
 
-__all__ = ["Config", "ConfigError", "import_callable", "load_config", "parse_config", "preset_scenario"]
+__all__ = ["Config", "ConfigError", "import_callable", "load_config", "parse_config", "preset_scenario", "read_text"]
 
 
 class ConfigError(ValueError):
@@ -592,17 +592,22 @@ def parse_config(data: dict[str, Any], *, where: str = "config", base: Path | No
     return cfg
 
 
+def read_text(path: Path, what: str, kind: str, *, unreadable_fix: str = "") -> str:
+    """The UTF-8 text of `path`, or a ConfigError naming the file, `what` it is and the `kind` of
+    file to give (e.g. "the config file", "a TOML file")."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read {what} ({exc.strerror}){unreadable_fix}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file in UTF-8 ({exc.reason} at byte {exc.start}); give {kind}") from exc
+
+
 def load_config(path: str | Path) -> Config:
     """Read and parse a TOML configuration file."""
     path = Path(path)
     where = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{where}: cannot read the config file ({exc.strerror}); check the path") from exc
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{where}: not a text file in UTF-8 ({exc.reason} at byte {exc.start}); "
-                          "give a TOML file") from exc
+    text = read_text(path, "the config file", "a TOML file", unreadable_fix="; check the path")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

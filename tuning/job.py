@@ -30,7 +30,7 @@ import torch
 import cfc_torch
 from cfc_torch import Gains, Scenario
 
-from .config import Config, ConfigError, load_config, preset_scenario
+from .config import Config, ConfigError, load_config, preset_scenario, read_text
 from .cost import CostWeights
 from .params import (
     KB_EDGE_FRACTION,
@@ -228,13 +228,7 @@ def feasible_scenario(scenario: Scenario, allowed: bool) -> tuple[Scenario, list
 def load_gains_file(path: Path, n: int) -> tuple[Gains, dict[str, Any]]:
     """One set of gains for n channels from a JSON file (a cfc-tune gains.json or {c, a, ...}),
     and the file's JSON object (its metadata: scenario, seeds, ...; {} for a bare gains object)."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the gains file ({exc.strerror})") from exc
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not a text file in UTF-8 ({exc.reason} at byte {exc.start}); give a gains "
-                          "JSON file") from exc
+    text = read_text(path, "the gains file", "a gains JSON file")
     try:
         gains = Gains.from_json(text)
         population = gains.population
