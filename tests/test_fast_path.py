@@ -12,6 +12,7 @@ import torch
 import cfc_torch as C
 
 STEPS, PATHS = 150, 6
+BOOKKEEPING_STEPS = 60  # the adjoint's bookkeeping tests: several segments, no long horizon needed
 
 
 @pytest.fixture(scope="module")
@@ -70,8 +71,10 @@ def test_gradients_agree(scenario):
         torch.testing.assert_close(grads[1][k], grads[0][k], rtol=1e-8, atol=1e-12, msg=k)
 
 
-def test_adjoint_segment_length_does_not_change_the_gradient(scenario):
-    kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, seed=5, record_every=None, compile=True)
+def test_adjoint_segment_length_does_not_change_the_gradient(scenario, fake_compiler):
+    # The adjoint's bookkeeping (segments, stores, recomputation) is the same for compiled and
+    # uncompiled step functions: the stand-in compiler keeps this test free of a VJP compile.
+    kw = dict(t_final=BOOKKEEPING_STEPS * 1e-3, n_paths=PATHS, seed=5, record_every=None, compile=True)
     out = []
     for seg in (7, 1000, 1, None):  # None: auto, which stores every state (segment 1) at this size
         leaves, G = _gains(scenario, True)
@@ -81,12 +84,13 @@ def test_adjoint_segment_length_does_not_change_the_gradient(scenario):
         torch.testing.assert_close(o, out[0], rtol=1e-12, atol=1e-14)
 
 
-def test_two_rollouts_alive_at_once_keep_their_own_states(scenario):
+def test_two_rollouts_alive_at_once_keep_their_own_states(scenario, fake_compiler):
+    # (The stand-in compiler: this is the adjoint's bookkeeping, not the kernels.)
     # A finished backward hands its state store to the next rollout (cfc_torch._adjoint._SPARE):
     # two rollouts whose backward has not run yet must not share it.
     from cfc_torch import _adjoint
 
-    kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, record_every=None, compile=True)
+    kw = dict(t_final=BOOKKEEPING_STEPS * 1e-3, n_paths=PATHS, record_every=None, compile=True)
     alone = []
     for seed in (11, 12):
         leaves, G = _gains(scenario, True)
@@ -183,7 +187,7 @@ def test_engines_are_cached_by_content_and_the_cache_is_bounded(scenario, monkey
     assert len(_engine._CACHE) == _engine.CACHE_SIZE
 
 
-def test_a_second_backward_through_the_fused_adjoint_is_a_clear_error(scenario):
+def test_a_second_backward_through_the_fused_adjoint_is_a_clear_error(scenario, fake_compiler):
     leaves, G = _gains(scenario, True)
     res = C.simulate(scenario, G, t_final=0.02, n_paths=2, seed=1, record_every=None, compile=True)
     assert str(res.engine) == "compiled + adjoint"
