@@ -50,7 +50,7 @@ def _worker(a: argparse.Namespace) -> None:
 
     distributed.setup()
     scenario = cfc_torch.presets.paper_example_1()
-    gains, _ = load_gains_file(Path(a.gains), scenario.n)
+    gains = load_gains_file(Path(a.gains), scenario.n).gains
     vs = VerificationSettings(paths=a.paths, batch=a.batch, t_final=a.horizon, dt=scenario.dt, compile=a.compile,
                               seed=a.seed)
     allow_recompiles(a.compile)

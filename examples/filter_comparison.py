@@ -293,8 +293,8 @@ def _setup(args: argparse.Namespace) -> tuple[dict[str, cfc_torch.Scenario], dic
     names = [v for v in VARIANTS if v == "levant" or v in names]  # the reference of the differences
     own_files = _variant_gains(args, names)
     base = cfc_torch.presets.PRESETS[args.preset]()
-    second, _ = load_gains_file(args.gains, base.n)
-    own = {v: load_gains_file(f, base.n)[0] for v, f in own_files.items()}
+    second = load_gains_file(args.gains, base.n).gains
+    own = {v: load_gains_file(f, base.n).gains for v, f in own_files.items()}
     if args.horizon is not None:
         base = dataclasses.replace(base, t_final=args.horizon)
     if base.paper_gains is None:

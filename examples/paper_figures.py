@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad is None:
         try:
             sc = cfc_torch.presets.PRESETS[args.preset]()
-            second, _ = load_gains_file(args.gains, sc.n)
+            second = load_gains_file(args.gains, sc.n).gains
             if args.horizon is not None:
                 sc = dataclasses.replace(sc, t_final=args.horizon)
             if sc.paper_gains is None:

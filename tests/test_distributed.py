@@ -79,7 +79,8 @@ COMMON = textwrap.dedent("""
         space = GainSpace(start=gentle_start(EX1.paper_gains, 3), n=3, tune="c,zeta")
         rs = random_search(EX1, space, candidates=7, settings=ts, group=2,
                            verification=VerificationSettings(t_final=0.05, batch=6, compile=False))
-        return {"candidates": rs.candidates, "checks": rs.checks, "source": rs.source}
+        return {"candidates": [c.to_dict() for c in rs.candidates], "checks": [c.to_dict() for c in rs.checks],
+                "source": rs.source}
 """)
 
 

@@ -70,7 +70,7 @@ def test_refined_design_is_the_one_its_verifications_ran_and_the_doc_quotes():
     from tuning.job import load_gains_file
 
     data = json.loads((ROOT / "examples" / "results" / "paper_example_1_refined.json").read_text())
-    gains, _ = load_gains_file(ROOT / "examples" / "results" / "paper_example_1_refined.json", 3)
+    gains = load_gains_file(ROOT / "examples" / "results" / "paper_example_1_refined.json", 3).gains
     assert float(gains.c[0]) == 2.2 and float(gains.kb.offset[0]) == pytest.approx(0.7 * 1.2525210900168298)
     peak_kb2 = float(gains.kb.offset[1] + gains.kb.amplitude[1].sum())
     assert peak_kb2 < 8.801117367933934  # under the sampled loop's cap of the tuner (kb_edge 0.75)

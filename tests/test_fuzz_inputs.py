@@ -99,7 +99,7 @@ _GAINS_FILE = Path(tempfile.mkdtemp(prefix="cfc-fuzz-")) / "gains.json"
 def test_the_cli_gains_loader_accepts_or_names_the_file(doc, n):
     _GAINS_FILE.write_text(json.dumps(doc))
     try:
-        gains, _ = load_gains_file(_GAINS_FILE, n)
+        gains = load_gains_file(_GAINS_FILE, n).gains
     except ConfigError as exc:
         assert _message(exc).startswith(str(_GAINS_FILE))
         return

@@ -1,5 +1,6 @@
 """tuning.records: the typed records of a run read every shipped file and a checkpoint of format 0, and write them back."""
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -170,3 +171,46 @@ def test_a_format0_checkpoint_resumes(tmp_path, capsys):
     assert cli.tune_main([*ARGS, "--no-progress", "--no-plots", "--out", str(done), "--resume"]) == 3
     captured = capsys.readouterr()
     assert "NOT VERIFIED" in captured.out and "is finished" in captured.err
+
+
+def test_random_search_rows_and_method_checks_write_their_json_rows():
+    from tuning.random_search import RandomSearchResult
+    from tuning.records import CandidateCheck, MethodCheck, RandomSearchRecord, ScreenedCandidate
+
+    entry = CheckEntry(passed=True, violations=0, paths=8, score=0.2, rms_e_late=0.1, peak=0.9, first_violation_s=None)
+    cand = ScreenedCandidate(index=3, cost=1.5, violation_fraction=0.25, gains={"c_1": 2.0, "zeta": 0.3})
+    assert list(cand.to_dict()) == ["index", "cost", "violation_fraction", "c_1", "zeta"] and cand["zeta"] == 0.3
+    check = CandidateCheck(index=3, check=entry)
+    assert check.to_dict() == {"index": 3, **entry.to_dict()} and check["score"] == 0.2
+    result = RandomSearchResult(gains=cfc_torch_gains(), passed_check=True, source="candidate 4 of 6",
+                                candidates=[cand], checks=[check], paths_each=2, budget_path_steps=120, wall_s=0.5)
+    st = RandomSearchState.of(result, gains={"c": [1.0]})
+    # one field list: the state's fields are the record's, in its order, then its layout
+    assert [f.name for f in dataclasses.fields(st)] == [f.name for f in dataclasses.fields(RandomSearchRecord)] + ["layout"]
+    assert st.candidates == [cand.to_dict()] and st.checks == [check.to_dict()] and st.paths_each == 2
+    assert _same(RandomSearchState.from_dict(st.to_dict()).to_dict(), st.to_dict())
+    tuner = MethodCheck(check=entry, source="iteration 2")
+    assert tuner.to_dict() == {**entry.to_dict(), "source": "iteration 2"}
+    base = MethodCheck(check=entry, source="candidate 1", spent=10, barrier_onset=0.8, penalty_scale=1.0,
+                       minibatch_cost=2.5)
+    assert list(base.to_dict())[-5:] == ["source", "spent", "barrier_onset", "penalty_scale", "minibatch_cost"]
+    assert base["spent"] == 10
+
+
+def test_a_newer_format_is_refused_with_the_files_message():
+    from tuning.records import file_format
+    from tuning.run import RunError
+
+    assert file_format({}, 1, "x {fmt}", "fix") == 0 and file_format({"format": 1}, 1, "x {fmt}", "fix") == 1
+    with pytest.raises(RunError, match=r"^the checkpoint is of format 2, newer than this version reads \(1\); update "
+                                       r"the package, or pick a new --out$"):
+        JobState.from_dict({"format": 2, "job": {}})
+    with pytest.raises(ValueError, match=r"^gains.json format 'x' is newer than this version reads \(1\); update the "
+                                         r"package$"):
+        RunArtifact.from_dict({"format": "x"})
+
+
+def cfc_torch_gains():
+    import cfc_torch
+
+    return cfc_torch.presets.PRESETS["paper-example-1"]().paper_gains

@@ -69,15 +69,15 @@ def test_autodiff_and_central_difference_agree_on_a_smooth_loop(smooth_report):
     # are crossed by no path between p e^-h and p e^h at this step).
     _, rep = smooth_report
     checked = dict.fromkeys(S.METRICS, 0)
-    for label, row in rep["sensitivity"].items():
+    for label, row in rep.sensitivity.items():
         for name in S.METRICS:
-            ad, fd = row[f"{name}_autodiff"], row[f"{name}_fd"]
-            scale = max(abs(row_[f"{name}_fd"]) for row_ in rep["sensitivity"].values())
+            ad, fd = row.metrics[name].autodiff, row.metrics[name].fd
+            scale = max(abs(row_.metrics[name].fd) for row_ in rep.sensitivity.values())
             assert ad == pytest.approx(fd, rel=1e-3, abs=1e-6 * scale), (label, name, ad, fd)
             checked[name] += abs(fd) > 1e-3 * scale
     # c_1..c_3 move every metric, the bias and the spread of e included: the comparison is not between zeros
     assert min(checked.values()) >= 2, checked
-    assert rep["sensitivity"]["zeta"]["rms_e_late"] == 0.0  # the first-order filter ignores ζ
+    assert rep.sensitivity["zeta"].metrics["rms_e_late"].estimate == 0.0  # the first-order filter ignores ζ
 
 
 def test_pooled_bias_and_spread_are_result_metrics_on_the_same_noise(smooth_report):
@@ -86,21 +86,21 @@ def test_pooled_bias_and_spread_are_result_metrics_on_the_same_noise(smooth_repo
     from tuning.seeds import seed_for
 
     sc, rep = smooth_report
-    assert rep["failed_paths"] == 0 and rep["group_sizes"] == [2, 2]
+    assert rep.failed_paths == 0 and rep.group_sizes == (2, 2)
     per = [ct.simulate(sc, sc.paper_gains, t_final=0.3, n_paths=2, seed=seed_for(3, "verify", g), record_every=None,
                        dtype=torch.float64).metrics() for g in range(2)]
     mean = sum(m["mean_e_late"] for m in per) / 2
     ms = sum(m["rms_e_late"] ** 2 for m in per) / 2
-    got = rep["metrics"]
-    assert got["mean_e_late"]["value"] == pytest.approx(mean, rel=1e-10)
-    assert got["sd_e_late"]["value"] == pytest.approx(math.sqrt(ms - mean**2), rel=1e-10)
-    assert got["rms_e_late"]["value"] ** 2 == pytest.approx(got["mean_e_late"]["value"] ** 2
-                                                           + got["sd_e_late"]["value"] ** 2, rel=1e-12)
+    got = rep.metrics
+    assert got["mean_e_late"].value == pytest.approx(mean, rel=1e-10)
+    assert got["sd_e_late"].value == pytest.approx(math.sqrt(ms - mean**2), rel=1e-10)
+    assert got["rms_e_late"].value ** 2 == pytest.approx(got["mean_e_late"].value ** 2
+                                                        + got["sd_e_late"].value ** 2, rel=1e-12)
     for m in per:  # each group's spread is Result.metrics' own sd_e_late
         assert m["sd_e_late"] == pytest.approx(math.sqrt(m["rms_e_late"] ** 2 - m["mean_e_late"] ** 2), rel=1e-12)
     for name in ("mean_e_late", "sd_e_late"):
-        lo, hi = got[name]["ci"]
-        assert lo <= got[name]["value"] <= hi and name in rep["definitions"]
+        lo, hi = got[name].ci
+        assert lo <= got[name].value <= hi and name in rep.definitions
 
 
 def _run_cli(tmp_path, *extra):
@@ -194,9 +194,9 @@ def test_c1_sensitivity_over_30_s_matches_the_central_difference(tmp_path):
     # autodiff (0.2 s: 20 % off); over 30 s it agrees to about 1 % (64 paths: the fused adjoint).
     sc = ct.presets.paper_example_1()
     rep = S.sensitivity(sc, sc.paper_gains, S.SensitivitySettings(paths=64, groups=4, compile=True, seed=7))
-    c1 = rep["sensitivity"]["c_1"]
-    assert c1["rms_e_late"] == pytest.approx(c1["rms_e_late_fd"], rel=0.05)
-    assert c1["rms_e_late_agree"] is True
+    c1 = rep.sensitivity["c_1"].metrics["rms_e_late"]
+    assert c1.estimate == pytest.approx(c1.fd, rel=0.05)
+    assert c1.agree is True
 
 
 def test_agreement_flag_needs_overlap_and_a_resolvable_difference():
@@ -216,7 +216,7 @@ def test_docs_show_the_shipped_reports():
         rep = json.loads((ROOT / "docs" / "figures" / f"sensitivity_{name}.json").read_text())
         assert rep["t_final"] == 30.0 and rep["paths"] == 256 and rep["command"] in " ".join(
             ln.strip().rstrip("\\").strip() for ln in page.splitlines())
-        table = S.format_table(rep)
+        table = S.format_table(S.SensitivityReport.from_dict(rep))
         assert table.splitlines()[2] in page  # the c_1 row as printed
         assert max(len(ln) for ln in table.splitlines()) <= 100
         c1 = rep["sensitivity"]["c_1"]
@@ -236,15 +236,15 @@ def test_the_designs_own_barrier_bounds_are_simulated_and_are_parameters(ex1):
     sc = dataclasses.replace(ex1, command_filter=ct.FirstOrderFilter(tau=0.05))  # no sign() switching
     settings = S.SensitivitySettings(paths=4, groups=2, t_final=0.3, fd_step=1e-4, seed=3)
     rep = S.sensitivity(sc, design, settings)
-    rows = rep["sensitivity"]
-    assert [rows[f"kb_{i}"]["value"] for i in (1, 2, 3)] == pytest.approx(kb.offset.tolist())
+    rows = rep.sensitivity
+    assert [rows[f"kb_{i}"].value for i in (1, 2, 3)] == pytest.approx(kb.offset.tolist())
     u2 = sum(float(ct.simulate(sc, design, t_final=0.3, n_paths=2, seed=seed_for(3, "verify", g),
                                record_every=None).int_u2.sum()) for g in range(2))
-    assert rep["metrics"]["rms_u"]["value"] == pytest.approx((u2 / (4 * 0.3)) ** 0.5, rel=1e-12)
+    assert rep.metrics["rms_u"].value == pytest.approx((u2 / (4 * 0.3)) ** 0.5, rel=1e-12)
     for i in (1, 2, 3):
-        row = rows[f"kb_{i}"]
-        assert row["rms_u_autodiff"] == pytest.approx(row["rms_u_fd"], rel=1e-3, abs=1e-9)
-    assert abs(rows["kb_2"]["rms_u"]) > 1e-4  # kb_2 enters K_2 and moves the control
+        cell = rows[f"kb_{i}"].metrics["rms_u"]
+        assert cell.autodiff == pytest.approx(cell.fd, rel=1e-3, abs=1e-9)
+    assert abs(rows["kb_2"].metrics["rms_u"].estimate) > 1e-4  # kb_2 enters K_2 and moves the control
 
 
 def test_parameters_list_the_variant_fields_the_gains_carry():

@@ -9,6 +9,7 @@ import cfc_torch
 from tuning.cost import CostWeights, cost
 from tuning.optimise import TunerSettings, TuningInterrupted, learning_rate, tune
 from tuning.params import GainSpace
+from tuning.records import FrontierBracket
 from tuning.verify import VerificationSettings
 
 SAFE = cfc_torch.Gains.uniform(3, c=2.0, a=2.0, gamma=1.0, sigma=0.1, zeta=20.0)
@@ -62,7 +63,7 @@ def test_resume_after_interruption_gives_the_same_result(ex1):
 
     with pytest.raises(TuningInterrupted) as exc:
         tune(ex1, space, settings=s, verification=vs, checkpoint=lambda st: saved.update(state=st), callback=stop_at_2)
-    assert exc.value.iteration == 2 and saved["state"]["iteration"] == 2
+    assert exc.value.iteration == 2 and saved["state"].iteration == 2
     resumed = tune(ex1, space, settings=s, verification=vs, resume=saved["state"])
     assert torch.equal(resumed.state.theta, full.state.theta)
     strip = [{k: v for k, v in h.items() if k != "wall_s"} for h in full.history]
@@ -232,15 +233,15 @@ def test_risk_target_ratchets_to_the_best_passing_design():
                        risk=RiskState(target=0.6, multiplier=1.0, penalty=3.0),
                        history=[record(1, 0.4, entry), record(2, 0.5), record(3, 0.7)])
     loop = _Loop(None, None, TunerSettings(risk=rc), CostWeights(), VerificationSettings(), state, torch.zeros(1))
-    loop.adapt_risk(entry, {"cvar": 0.6}, best_now=True)  # mean CVaR since the last check: 0.6
+    loop.adapt_risk(entry, record(4, 0.6), best_now=True)  # mean CVaR since the last check: 0.6
     assert state.risk == RiskState(target=pytest.approx(0.65), multiplier=pytest.approx(1.0), penalty=3.0)
     state.history.append(record(4, 0.6, entry))
-    loop.adapt_risk(dataclasses.replace(entry, passed=False), {"cvar": 0.9}, best_now=False)
+    loop.adapt_risk(dataclasses.replace(entry, passed=False), record(5, 0.9), best_now=False)
     # λ: 1 + 3 (0.9 - ρ̄ 0.65); ρ̄: min(0.65, 0.9 - 0.1); μ doubles
     assert state.risk.multiplier == pytest.approx(1.75) and state.risk.target == pytest.approx(0.65)
     assert state.risk.penalty == 6.0
     state.history.append(record(5, 0.9, dataclasses.replace(entry, passed=False)))
-    loop.adapt_risk(dataclasses.replace(entry, passed=False), {"cvar": 0.7}, best_now=False)
+    loop.adapt_risk(dataclasses.replace(entry, passed=False), record(6, 0.7), best_now=False)
     assert state.risk.target == pytest.approx(0.6)  # min(0.65, 0.7 - 0.1)
 
 
@@ -285,7 +286,7 @@ def test_frontier_bisection_between_the_passing_and_the_failed_iterate(ex1):
     else:
         assert str(res.source) == "start"
     # resumed after the first frontier check: the same bisection and the same result
-    first = next(d for d in saved if d["frontier"] is not None and d["frontier"].get("done") == 1)
+    first = next(d for d in saved if isinstance(d.frontier, FrontierBracket) and d.frontier.done == 1)
     again = tune(ex1, space, settings=s, verification=vs, resume=first)
     assert [(r["kappa"], r["check_passed"]) for r in again.frontier] == [(r["kappa"], r["check_passed"])
                                                                         for r in res.frontier]

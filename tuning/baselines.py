@@ -47,7 +47,7 @@ from .checks import CheckEntry, better, check_entries
 from .optimise import TuneResult, tune
 from .settings import TunerSettings, minibatch_horizon
 from .params import GainSpace
-from .records import Source
+from .records import MethodCheck, Source
 from .seeds import seed_for
 from .verify import VerificationSettings, check_feasible
 
@@ -223,13 +223,10 @@ class Checked:
     penalty_scale: float
     minibatch_cost: float | None = None
 
-    def record(self) -> dict[str, Any]:
-        """The JSON form: the entry's fields, then where it was (θ left out)."""
-        out = {**self.entry.to_dict(), "source": self.source, "spent": self.spent,
-               "barrier_onset": self.barrier_onset, "penalty_scale": self.penalty_scale}
-        if self.minibatch_cost is not None:
-            out["minibatch_cost"] = self.minibatch_cost
-        return out
+    def record(self) -> MethodCheck:
+        """Its row in MethodRun.checks: the entry, then where it was (θ left out)."""
+        return MethodCheck(check=self.entry, source=self.source, spent=self.spent, barrier_onset=self.barrier_onset,
+                           penalty_scale=self.penalty_scale, minibatch_cost=self.minibatch_cost)
 
 
 # ---------------------------------------------------------------------------- evaluation layer
@@ -463,7 +460,7 @@ class MethodRun:
         spent, budget: path-steps simulated (exactly), and the budget the run was given.
         wall_s: wall time of the run (compilation excluded when the caller warmed up).
         curve: (path-steps so far, best passing check score or None) after every check.
-        checks: the check entries (score, passed, violations, tail, ..., spent), without θ.
+        checks: one MethodCheck per check, in order (θ left out).
         generations: tuner iterations, or baseline generations.
         evaluations: candidates simulated on minibatches (probes not included).
     """
@@ -478,7 +475,7 @@ class MethodRun:
     budget: int
     wall_s: float
     curve: list[tuple[int, float | None]]
-    checks: list[dict[str, Any]] = field(default_factory=list)
+    checks: list[MethodCheck] = field(default_factory=list)
     generations: int = 0
     evaluations: int = 0
 
@@ -552,10 +549,10 @@ def run_tuner(scenario: Scenario, space: GainSpace, *, settings: TunerSettings, 
     spent, curve = plan.curve(result, weights)
     state = result.state
     theta = state.best.theta if state.best is not None else state.theta
-    checks = [{**state.start_check.to_dict(), "source": "start"}] + [
-        {**r.check.to_dict(), "source": str(Source.of_iteration(r.iteration))}
+    checks = [MethodCheck(check=state.start_check, source="start")] + [
+        MethodCheck(check=r.check, source=str(Source.of_iteration(r.iteration)))
         for r in result.history if r.check is not None] + [
-        {**r.check.to_dict(), "source": str(r.source)} for r in result.frontier]
+        MethodCheck(check=r.check, source=str(r.source)) for r in result.frontier]
     return MethodRun(method="gradient", seed=settings.seed, gains=result.gains, theta=theta.detach().clone(),
                      passed_check=result.passed_check, source=str(result.source), spent=spent,
                      budget=planned if budget is None else budget, wall_s=wall, curve=curve, checks=checks,

@@ -11,8 +11,9 @@ spells it (`--tune`, `--kb-edge`) or the config key, the value and a fix.
     result = tuning.run.run_job(job)
 
 Gains files (a cfc-tune gains.json, or a JSON object {c, a, gamma, sigma, zeta, ...}) are read
-by `load_gains_file`; `with_file_structure` gives the scenario in the controller structure the
-file records, and `check_gains_bounds` refuses a file whose own barrier bounds reach <= 0.
+by `load_gains_file` into a `GainsFile`; `with_file_structure` gives the scenario in the
+controller structure the file records, and `check_gains_bounds` refuses a file whose own barrier
+bounds reach <= 0.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from typing import Any
 import torch
 
 import cfc_torch
-from cfc_torch import Gains, Scenario
+from cfc_torch import ControllerVariant, Gains, Scenario
 
 from .config import Config, ConfigError, load_config, preset_scenario, read_text
 from .cost import CostWeights
@@ -42,13 +43,15 @@ from .params import (
     parse_box,
     parse_tune,
 )
-from .run import TuneJob
+from .run import ScenarioInfo, TuneJob
 from .seeds import SeedError, role_range
 from .settings import RiskConstraint, TunerSettings, minibatch_horizon
 from .verify import VerificationSettings, check_feasible
 
 __all__ = [
     "START_MODES",
+    "GainsFile",
+    "ScenarioInfo",
     "ScenarioRequest",
     "TuneRequest",
     "VerifyInputs",
@@ -188,15 +191,16 @@ def _settings(cls: type, base: dict[str, Any], flags: dict[str, Any], where: str
         raise ConfigError(f"{where}: {exc}") from exc
 
 
-def resolve_scenario(request: ScenarioRequest, cfg: Config | None) -> tuple[Scenario, dict[str, Any]]:
-    """(the scenario, how it was given) from --preset or the config's [scenario], with --horizon/--dt."""
+def resolve_scenario(request: ScenarioRequest, cfg: Config | None) -> tuple[Scenario, ScenarioInfo]:
+    """(the scenario, how it was given: its preset or config) from --preset or the config's
+    [scenario], with --horizon/--dt."""
     if request.preset and cfg is not None and cfg.scenario is not None:
         raise ConfigError(f"--preset {request.preset} and the [scenario] of {request.config} both give a scenario; "
                           "give one of them")
     if request.preset:
-        sc, info = preset_scenario(request.preset), {"preset": request.preset}
+        sc, info = preset_scenario(request.preset), ScenarioInfo(preset=request.preset)
     elif cfg is not None and cfg.scenario is not None:
-        sc, info = cfg.scenario, {"config": str(request.config)}
+        sc, info = cfg.scenario, ScenarioInfo(config=str(request.config))
     else:
         raise ConfigError("no scenario: give --preset NAME (e.g. paper-example-1) or a --config with [scenario]")
     for flag, key, value in (("--horizon", "t_final", request.horizon), ("--dt", "dt", request.dt)):
@@ -225,9 +229,82 @@ def feasible_scenario(scenario: Scenario, allowed: bool) -> tuple[Scenario, list
 
 
 # ---------------------------------------------------------------------------- gains files
-def load_gains_file(path: Path, n: int) -> tuple[Gains, dict[str, Any]]:
+@dataclass(frozen=True, kw_only=True)
+class GainsFile:
+    """A gains file as read (`load_gains_file`): its gains, and what its JSON object records of them.
+
+    The recorded entries are kept as the file writes them and checked where a command uses them
+    (`variant`, `run_seed`, `tune_seeds`), so that a command that does not use an entry does not
+    refuse the file for it.
+
+    Attributes:
+        path: the file (the errors name it).
+        gains: one set of gains for n channels (or scalars); a written-out default ζ_m (cfc-tune
+            files) reads as tied to ζ.
+        records_controller: whether its gains record a controller structure: a "controller" entry in
+            its "gains" object, or in the file's object itself for a bare gains object.
+        controller: that entry as written ({"variant": NAME, ...settings}, a name, or None for the
+            paper's structure); None where none is recorded.
+        seed: "seeds"."seed" as written (cfc-tune: the run seed, an int >= 0); None: not recorded.
+        tune: "seeds"."tune" as written (cfc-tune: [lo, hi], the tuning noise seeds lo <= s < hi);
+            None: not recorded.
+        scenario_name: "scenario"."name" as written (cfc-tune: the name of the scenario it was made
+            for); None: not recorded.
+    """
+
+    path: Path
+    gains: Gains
+    records_controller: bool = False
+    controller: object = None
+    seed: object = None
+    tune: object = None
+    scenario_name: object = None
+
+    @classmethod
+    def of(cls, path: Path, gains: Gains, data: object) -> GainsFile:
+        """The file at `path` with these gains, its entries taken from `data`, the file's parsed
+        JSON (entries of the wrong JSON type count as not recorded)."""
+        meta = data if isinstance(data, dict) else {}
+        entry = meta.get("gains") if isinstance(meta.get("gains"), dict) else meta
+        seeds = meta.get("seeds") if isinstance(meta.get("seeds"), dict) else {}
+        scenario = meta.get("scenario") if isinstance(meta.get("scenario"), dict) else {}
+        return cls(path=path, gains=gains, records_controller="controller" in entry,
+                   controller=entry.get("controller"), seed=seeds.get("seed"), tune=seeds.get("tune"),
+                   scenario_name=scenario.get("name"))
+
+    def variant(self) -> ControllerVariant | None:
+        """The recorded controller structure (None: the paper's); ConfigError naming the file if
+        the entry names none. Only for a file that `records_controller`."""
+        try:
+            return cfc_torch.variant_from_dict(self.controller)
+        except cfc_torch.CFCError as exc:
+            raise ConfigError(f"{self.path}: gains.controller: {exc}") from exc
+
+    def run_seed(self) -> int | None:
+        """The run seed of a cfc-tune gains file (its seeds.seed), None for other files;
+        ConfigError naming the file if it is no int >= 0."""
+        seed = self.seed
+        if seed is None:
+            return None
+        if not (isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
+            raise ConfigError(f"{self.path}: seeds.seed = {seed!r}; expected the run seed cfc-tune writes (an int >= 0)")
+        return seed
+
+    def tune_seeds(self) -> tuple[int, int] | None:
+        """(lo, hi): the noise seeds lo <= s < hi the gains were tuned on (seeds.tune), None where
+        the file records none; ConfigError naming the file if it is no [lo, hi] of ints."""
+        tuned = self.tune
+        if tuned is None:
+            return None
+        if not (isinstance(tuned, list) and len(tuned) == 2 and all(isinstance(v, int) for v in tuned)):
+            raise ConfigError(f"{self.path}: seeds.tune = {tuned!r}; expected [lo, hi] as cfc-tune writes it (or no "
+                              "seeds)")
+        return tuned[0], tuned[1]
+
+
+def load_gains_file(path: Path, n: int) -> GainsFile:
     """One set of gains for n channels from a JSON file (a cfc-tune gains.json or {c, a, ...}),
-    and the file's JSON object (its metadata: scenario, seeds, ...; {} for a bare gains object)."""
+    with what the file records of them (GainsFile: controller structure, seeds, scenario)."""
     text = read_text(path, "the gains file", "a gains JSON file")
     try:
         gains = Gains.from_json(text)
@@ -237,33 +314,27 @@ def load_gains_file(path: Path, n: int) -> tuple[Gains, dict[str, Any]]:
         raise ConfigError(f"{path}: {exc}") from exc
     if population is not None:
         raise ConfigError(f"{path} holds {population} candidates (lists of lists); give one set of gains")
-    meta: dict[str, Any] = {}
     try:
         data = json.loads(text)
-        meta = data if isinstance(data, dict) else {}
     except ValueError:
-        pass
+        data = None
     # A written-out default ζ_m (cfc-tune files) goes back to "tied to ζ".
     if gains.zeta_m is not None:
         dflt = cfc_torch.gains.default_zeta_m(gains.zeta)
         if bool(torch.allclose(gains.zeta_m.to(torch.float64), dflt.to(torch.float64), rtol=1e-12, atol=0)):
             gains = dataclasses.replace(gains, zeta_m=None)
-    return gains, meta
+    return GainsFile.of(path, gains, data)
 
 
-def with_file_structure(path: Path, meta: dict[str, Any], scenario: Scenario) -> Scenario:
+def with_file_structure(file: GainsFile, scenario: Scenario) -> Scenario:
     """The scenario with the controller structure a gains file records ("controller" in its gains).
 
     A file that records none keeps the scenario's structure, so that files of the paper's
     structure read as they always have.
     """
-    gains = meta.get("gains") if isinstance(meta.get("gains"), dict) else meta
-    if not isinstance(gains, dict) or "controller" not in gains:
+    if not file.records_controller:
         return scenario
-    try:
-        variant = cfc_torch.variant_from_dict(gains["controller"])
-    except cfc_torch.CFCError as exc:
-        raise ConfigError(f"{path}: gains.controller: {exc}") from exc
+    variant = file.variant()
     return scenario if variant == scenario.options.variant else scenario.with_controller(variant=variant)
 
 
@@ -300,10 +371,10 @@ def reference_designs(specs: list[str], scenario: Scenario) -> dict[str, cfc_tor
         if name.strip() in ("tuned", "paper", "start") or name.strip() in out:
             raise ConfigError(f"--reference {spec}: the name {name.strip()!r} is taken; pick another")
         path = Path(file.strip())
-        gains, meta = load_gains_file(path, scenario.n)
-        check_gains_bounds(path, gains, scenario.t_final)
-        variant = with_file_structure(path, meta, scenario.with_controller(variant=None)).options.variant
-        out[name.strip()] = cfc_torch.Design(gains=gains, variant=variant)
+        file = load_gains_file(path, scenario.n)
+        check_gains_bounds(path, file.gains, scenario.t_final)
+        variant = with_file_structure(file, scenario.with_controller(variant=None)).options.variant
+        out[name.strip()] = cfc_torch.Design(gains=file.gains, variant=variant)
     return out
 
 
@@ -360,14 +431,14 @@ def _start_gains(r: TuneRequest, cfg: Config | None, scenario: Scenario) -> tupl
     """(start gains, the scenario in their controller structure: a --start file's own, if it records one)."""
     if r.start not in START_MODES:
         path = Path(r.start)
-        gains, meta = load_gains_file(path, scenario.n)
-        file_sc = with_file_structure(path, meta, scenario)
+        file = load_gains_file(path, scenario.n)
+        file_sc = with_file_structure(file, scenario)
         if file_sc.options.variant != scenario.options.variant and scenario.options.variant is not None:
             raise ConfigError(f"--start {r.start}: the file's gains are for the controller "
                               f"{_structure_name(file_sc)}, the config selects {_structure_name(scenario)}; start "
                               "from gains of the selected structure, or drop [scenario.options] variant")
-        check_gains_bounds(path, gains, scenario.t_final)
-        return gains, file_sc
+        check_gains_bounds(path, file.gains, scenario.t_final)
+        return file.gains, file_sc
     if cfg is not None and cfg.start is not None:
         try:
             cfg.start.broadcast(scenario.n, dtype=torch.float64, device="cpu")
@@ -412,7 +483,7 @@ def tune_job(r: TuneRequest, command: list[str]) -> TuneJob:
     scenario, info = resolve_scenario(r, cfg)
     if r.variant is not None:
         scenario = scenario.with_controller(variant=cfc_torch.variant_from_dict(r.variant))
-        info = {**info, "variant": r.variant}
+        info = dataclasses.replace(info, variant=r.variant)
     settings, weights, verification = _run_settings(r, cfg, scenario)
     space, candidates, scenario = _space(r, cfg, scenario)
     refs: dict[str, Gains | cfc_torch.Design] = {}
@@ -498,41 +569,27 @@ class VerifyInputs:
         scenario: in the gains file's controller structure, feasible or set to simulate anyway
             (`feasible_scenario`).
         gains: the file's gains.
-        meta: the file's JSON object.
+        file: the gains file as read.
         settings: the verification's settings (its horizon and step the scenario's).
         whose: a sentence saying whose noise the verification runs on.
     """
 
     scenario: Scenario
     gains: Gains
-    meta: dict[str, Any]
+    file: GainsFile
     settings: VerificationSettings
     whose: str
 
 
-def _check_not_tuned_on(path: Path, meta: dict[str, Any], vs: VerificationSettings) -> None:
+def _check_not_tuned_on(file: GainsFile, vs: VerificationSettings) -> None:
     """Honesty check: the verification seeds must not be among those the gains were tuned on."""
-    seeds = meta.get("seeds")
-    tuned = seeds.get("tune") if isinstance(seeds, dict) else None
+    tuned = file.tune_seeds()
     if tuned is None:
         return
-    if not (isinstance(tuned, list) and len(tuned) == 2 and all(isinstance(v, int) for v in tuned)):
-        raise ConfigError(f"{path}: seeds.tune = {tuned!r}; expected [lo, hi] as cfc-tune writes it (or no seeds)")
     lo, hi = tuned
     clash = [s for s in vs.seeds() if lo <= s < hi]
     if clash:
         raise ConfigError(f"verification seeds {clash[:3]} were used for tuning these gains; use another --seed")
-
-
-def _file_run_seed(path: Path, meta: dict[str, Any]) -> int | None:
-    """The run seed of a cfc-tune gains file (its seeds.seed), None for other files."""
-    seeds = meta.get("seeds")
-    seed = seeds.get("seed") if isinstance(seeds, dict) else None
-    if seed is None:
-        return None
-    if not (isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
-        raise ConfigError(f"{path}: seeds.seed = {seed!r}; expected the run seed cfc-tune writes (an int >= 0)")
-    return seed
 
 
 def _scenario_from_file(r: VerifyRequest) -> VerifyRequest:
@@ -583,10 +640,10 @@ def verify_inputs(r: VerifyRequest, note: Callable[[str], None] | None = None) -
     r = _scenario_from_file(r)
     cfg = load_config(r.config) if r.config else None
     scenario, _ = resolve_scenario(r, cfg)
-    gains, meta = load_gains_file(r.gains, scenario.n)
-    scenario = with_file_structure(r.gains, meta, scenario)
+    file = load_gains_file(r.gains, scenario.n)
+    scenario = with_file_structure(file, scenario)
     cfgv = dict(cfg.verify) if cfg else {}
-    seed, whose = _verify_seed(r, cfgv, _file_run_seed(r.gains, meta))
+    seed, whose = _verify_seed(r, cfgv, file.run_seed())
     cfgv.pop("seed", None)
     flags = {"paths": r.paths, "batch": r.batch, "level": r.level, "confidence": r.confidence,
              "dtype": r.dtype, "precision": r.precision, "seed": seed,
@@ -596,12 +653,12 @@ def verify_inputs(r: VerifyRequest, note: Callable[[str], None] | None = None) -
     vs = _settings(VerificationSettings, cfgv, flags, "verification settings",
                    {"paths": "--paths", "batch": "--batch", "level": "--level", "confidence": "--confidence"})
     vs = dataclasses.replace(vs, t_final=scenario.t_final, dt=scenario.dt)
-    _check_not_tuned_on(r.gains, meta, vs)
-    file_scenario = meta.get("scenario", {}).get("name") if isinstance(meta.get("scenario"), dict) else None
+    _check_not_tuned_on(file, vs)
+    file_scenario = file.scenario_name
     if file_scenario and file_scenario != scenario.name and note is not None:
         note(f"note: {r.gains} was made for scenario {file_scenario!r}; verifying on {scenario.name!r}")
     scenario, _ = feasible_scenario(scenario, vs.allow_infeasible)
-    check_gains_bounds(r.gains, gains, scenario.t_final)
+    check_gains_bounds(r.gains, file.gains, scenario.t_final)
     if r.compare_paper and scenario.paper_gains is None:
         raise ConfigError(f"--compare-paper: scenario {scenario.name!r} has no paper gains")
-    return VerifyInputs(scenario=scenario, gains=gains, meta=meta, settings=vs, whose=whose)
+    return VerifyInputs(scenario=scenario, gains=file.gains, file=file, settings=vs, whose=whose)

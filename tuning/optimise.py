@@ -18,8 +18,9 @@ Lagrangian's multiplier, and the checks set its target ρ̄: the minibatch CVaR 
 passing design plus an allowance, lowered by a failed check (tuning.settings.RiskConstraint).
 
 The loop state (`TunerState`: θ, optimiser state, iteration, history, best, adaptation) is
-handed to a checkpoint callback after every iteration as a plain dict (`TunerState.to_dict`, the
-typed records of `tuning.records` in their dict forms);
+handed to a checkpoint callback after every iteration, a copy of its own that the loop does not
+change (`TunerState.to_dict` gives its checkpoint form, the typed records of `tuning.records` in
+their dict forms, and `TunerState.from_dict` reads it back);
 `tune(..., resume=state)` continues it and gives the same result as an uninterrupted run,
 because every random number is derived from the seed and the iteration index, and the
 learning rate is a function of the iteration.
@@ -31,7 +32,7 @@ import copy
 import math
 import time
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -361,8 +362,9 @@ class _Loop:
         return replace(w, barrier_onset=st.barrier_onset, barrier=w.barrier * st.penalty_scale,
                        peak=w.peak * st.penalty_scale)
 
-    def gradient_step(self, it: int) -> dict[str, Any]:
-        """One minibatch gradient and optimiser step; returns the step's columns (IterationRecord.columns)."""
+    def gradient_step(self, it: int) -> IterationRecord:
+        """One minibatch gradient and optimiser step at iteration `it` (from 0); returns the
+        iteration's record with the step's columns, before its check (IterationRecord.columns)."""
         s, st = self.settings, self.state
         horizon, dt = minibatch_horizon(self.scenario, s)
         steps = round(horizon / dt)
@@ -402,21 +404,21 @@ class _Loop:
         record.update(grad_norm=float(mg.grad.norm()) if finite else math.nan, step_skipped=not finite)
         record.update(mg.record)
         record.update(self.space.describe(self.theta))
-        return record
+        return IterationRecord(iteration=it + 1, columns=record)
 
-    def recent_cvar(self, record: Mapping[str, Any]) -> float:
+    def recent_cvar(self, step: IterationRecord) -> float:
         """Mean minibatch CVaR_β(ρ) since the previous check (this iteration's step columns included)."""
-        vals = [record["cvar"]]
+        vals = [step.columns["cvar"]]
         for r in reversed(self.state.history):
             if r.check is not None:
                 break
             vals.append(r.columns["cvar"])
         return sum(vals) / len(vals)
 
-    def adapt_risk(self, entry: CheckEntry, record: Mapping[str, Any], best_now: bool) -> None:
+    def adapt_risk(self, entry: CheckEntry, step: IterationRecord, best_now: bool) -> None:
         """The risk constraint's outer step (RiskConstraint): multiplier, then the ratchet of ρ̄."""
         rc, r = self.settings.risk, self.state.risk
-        cvar = self.recent_cvar(record)
+        cvar = self.recent_cvar(step)
         lam = r.multiplier if r.target is None else max(0.0, r.multiplier + r.penalty * (cvar - r.target))
         target, penalty = r.target, r.penalty
         if entry.passed and best_now:
@@ -426,12 +428,12 @@ class _Loop:
             penalty = min(rc.penalty * rc.penalty_cap, penalty * rc.penalty_growth)
         self.state.risk = RiskState(target=target, multiplier=lam, penalty=penalty)
 
-    def adapt_after_check(self, entry: CheckEntry, record: Mapping[str, Any], best_now: bool) -> int | None:
-        """Move the safety terms after a check; on a failed one, tighten and maybe backtrack.
-        Returns the iteration it went back to (None: it did not)."""
+    def adapt_after_check(self, entry: CheckEntry, step: IterationRecord, best_now: bool) -> int | None:
+        """Move the safety terms after a check of the iterate of `step` (gradient_step's record);
+        on a failed one, tighten and maybe backtrack. Returns the iteration it went back to (None: it did not)."""
         s, st = self.settings, self.state
         if st.risk is not None:
-            self.adapt_risk(entry, record, best_now)
+            self.adapt_risk(entry, step, best_now)
         if entry.passed:
             return None
         st.barrier_onset = max(s.margin_floor, st.barrier_onset - s.margin_step)
@@ -464,10 +466,10 @@ class _Loop:
             st.stopped = Stopped(StopReason.EARLY_STOP, s.patience)
         return record
 
-    def snapshot(self) -> dict[str, Any]:
+    def sync(self) -> None:
+        """Write the live θ and the optimiser's state into the loop state."""
         self.state.theta = self.theta.detach().clone()
         self.state.optimizer = None if self.opt is None else copy.deepcopy(self.opt.state_dict())
-        return self.state.to_dict()
 
 
 def tune(
@@ -477,8 +479,8 @@ def tune(
     settings: TunerSettings = TunerSettings(),
     weights: CostWeights = CostWeights(),
     verification: VerificationSettings = VerificationSettings(),
-    resume: dict[str, Any] | None = None,
-    checkpoint: Callable[[dict[str, Any]], None] | None = None,
+    resume: TunerState | None = None,
+    checkpoint: Callable[[TunerState], None] | None = None,
     callback: Callable[[IterationRecord, TunerState], None] | None = None,
     start_check: CheckEntry | None = None,
     notes: Callable[[PhaseNote], None] | None = None,
@@ -491,8 +493,10 @@ def tune(
         space: which gains, their start and box (tuning.params.GainSpace).
         settings, weights: the loop and the cost.
         verification: horizon, dt, dtype and batch of the checks (their paths are check_paths).
-        resume: a state dict from a checkpoint (TunerState.to_dict): continue it.
-        checkpoint: called with the state dict after every completed iteration (e.g. an atomic save).
+        resume: a state from a checkpoint (TunerState.from_dict of its dict form): continue it
+            (the loop works on a copy; the given state is left as it is).
+        checkpoint: called with a copy of the state after every completed iteration (e.g. an
+            atomic save of its TunerState.to_dict).
         callback: called as callback(record, state) after every iteration (progress bars); it may
             raise KeyboardInterrupt.
         start_check: the start's check if it was already checked on this run's check batch
@@ -512,7 +516,7 @@ def tune(
     if resume is None:
         state = TunerState.new(space, s, weights)
     else:
-        state = TunerState.from_dict(resume)
+        state = copy.deepcopy(resume)
         state.require_match(space, s, weights)
     loop = _Loop(scenario, space, s, weights, verification, state,
                  theta=state.theta.detach().clone().requires_grad_(True), notes=notes)
@@ -521,7 +525,8 @@ def tune(
     def save() -> None:
         state.wall_s = time.perf_counter() - t_start
         if checkpoint is not None:
-            checkpoint(loop.snapshot())
+            loop.sync()
+            checkpoint(copy.deepcopy(state))
 
     try:
         loop.opt = _make_optimizer(s, loop.theta, state.optimizer)  # imports torch._dynamo: inside the handler
@@ -545,7 +550,7 @@ def tune(
             it = state.iteration
             loop.note(PhaseNote(phase="tune", doing=f"iteration {it + 1} of {s.iterations}: minibatch gradient",
                                 expect_s=eta.expect("gradient", step_model), compiling=compiling, inner=True))
-            columns = loop.gradient_step(it)
+            step = loop.gradient_step(it)
             if not compiling:
                 eta.measured("gradient", step_model, time.perf_counter() - t_it)
             compiling = False
@@ -554,9 +559,9 @@ def tune(
                 entry = loop.check(loop.theta, f"iteration {it + 1} of {s.iterations}: checking the iterate")
                 kept = loop.keep_if_better(entry, it + 1, Source.of_iteration(it + 1))
                 loop.remember_failed(entry, it + 1)
-                back = loop.adapt_after_check(entry, columns, best_now=kept)
-            record = loop.track_progress(IterationRecord(iteration=it + 1, columns=columns, check=entry,
-                                                         backtracked_to=back, wall_s=time.perf_counter() - t_it))
+                back = loop.adapt_after_check(entry, step, best_now=kept)
+            record = loop.track_progress(replace(step, check=entry, backtracked_to=back,
+                                                 wall_s=time.perf_counter() - t_it))
             save()
             if callback is not None:
                 callback(record, state)
@@ -587,7 +592,7 @@ def tune(
 
     best = state.best or BestIterate(theta=space.to_theta(), iteration=0, source=Source.start(),
                                      entry=state.start_check)
-    loop.snapshot()
+    loop.sync()
     return TuneResult(gains=space.to_gains(best.theta.detach()), source=best.source, passed_check=best.entry.passed,
                       start_passed_check=state.start_check.passed, history=state.history, state=state,
                       stopped=state.stopped, frontier=state.frontier_log)

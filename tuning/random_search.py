@@ -15,7 +15,6 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 
@@ -27,33 +26,23 @@ from .cost import CostWeights, cost
 from .checks import better, check_entries
 from .settings import TunerSettings, minibatch_horizon
 from .params import GainSpace
+from .records import CandidateCheck, RandomSearchRecord, ScreenedCandidate
 from .seeds import seed_for
 from .verify import VerificationSettings, check_feasible
 
 __all__ = ["RandomSearchResult", "baseline_budget", "random_search"]
 
 
-@dataclass
-class RandomSearchResult:
-    """The baseline's pick and its bookkeeping.
+@dataclass(frozen=True, kw_only=True)
+class RandomSearchResult(RandomSearchRecord[Gains, ScreenedCandidate, CandidateCheck]):
+    """The baseline's pick and its bookkeeping (the fields of `tuning.records.RandomSearchRecord`).
 
     Attributes:
         gains: the best candidate passing the check (else the least violating checked one).
-        passed_check: whether it passed.
-        source: "candidate j of N".
-        candidates: per candidate {index, cost, violation_fraction, gains...}, in draw order.
-        checks: check entries of the shortlisted candidates.
-        paths_each, budget_path_steps, wall_s: the budget actually spent.
+        candidates: one ScreenedCandidate per candidate, in draw order.
+        checks: one CandidateCheck per shortlisted candidate.
+        passed_check, source, paths_each, budget_path_steps, wall_s: as RandomSearchRecord's.
     """
-
-    gains: Gains
-    passed_check: bool
-    source: str
-    candidates: list[dict[str, Any]]
-    checks: list[dict[str, Any]]
-    paths_each: int
-    budget_path_steps: int
-    wall_s: float
 
 
 def baseline_budget(settings: TunerSettings, steps: int, candidates: int) -> tuple[int, int]:
@@ -94,7 +83,7 @@ def random_search(
     thetas = space.sample(candidates, gen)
     noise_seed = seed_for(s.seed, "tune", 0)
     t0 = time.perf_counter()
-    rows: list[dict[str, Any]] = []
+    rows: list[ScreenedCandidate] = []
     if progress is not None:
         progress(0, candidates)
     starts = list(range(0, candidates, group))
@@ -108,19 +97,21 @@ def random_search(
                                      barrier_onset=weights.barrier_onset, compile=s.compile)
             cv = cost(res, weights)
         for j in range(th.shape[0]):
-            rows.append({"index": lo + j, "cost": float(cv.total[j]),
-                         "violation_fraction": float(cv.violation_fraction[j]), **space.describe(th[j])})
+            rows.append(ScreenedCandidate(index=lo + j, cost=float(cv.total[j]),
+                                          violation_fraction=float(cv.violation_fraction[j]),
+                                          gains=space.describe(th[j])))
         if progress is not None:
             progress(min(lo + group, candidates), candidates)
-    rows = sorted((r for part in distributed.gather(rows) for r in part), key=lambda r: r["index"])
+    rows = sorted((r for part in distributed.gather(rows) for r in part), key=lambda r: r.index)
     n_checks = (s.iterations // s.check_every if s.check_every else 0) + 1  # the tuner's checks of iterates
-    order = sorted(range(candidates), key=lambda i: (rows[i]["cost"], i))
+    order = sorted(range(candidates), key=lambda i: (rows[i].cost, i))
     short = order[: max(1, min(n_checks, candidates))]
     entries = check_entries(scenario, [space.to_gains(thetas[i]) for i in short], settings=s, weights=weights,
                             verification=verification)
-    checks, best, best_i = [], None, short[0]
+    checks: list[CandidateCheck] = []
+    best, best_i = None, short[0]
     for i, entry in zip(short, entries, strict=True):
-        checks.append({"index": i, **entry.to_dict()})
+        checks.append(CandidateCheck(index=i, check=entry))
         if better(entry, best):
             best, best_i = entry, i
     return RandomSearchResult(

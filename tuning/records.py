@@ -11,16 +11,21 @@ the benchmarks) hold their dict forms, written by ``to_dict`` and read by ``from
 - `FailedIterate`: a checked iterate that failed (the bisection's far end); `FrontierBracket`
   or `FrontierSkipped`: the bisection's bracket, or why there is none;
 - `VerificationMetrics`: the SPEC §6 metrics of a held-out verification (`tuning.verify`);
-- `RandomSearchState`: the random-search baseline's pick and bookkeeping, as checkpointed;
+- `ScreenedCandidate` and `CandidateCheck`: a random-search candidate on the minibatch, and the
+  check of a shortlisted one; `RandomSearchRecord`: the random search's pick and bookkeeping,
+  one field list for its result (`tuning.random_search.RandomSearchResult`) and
+  `RandomSearchState`, the same as checkpointed;
+- `MethodCheck`: one check of a tuner's or a baseline's run (`tuning.baselines.MethodRun`);
 - `RunArtifact`: the content of gains.json (``"format": ARTIFACT_FORMAT``);
 - `PhaseNote`: what a phase of a job is about to do and how long it expects to take.
 
-A history record, a frontier check and the verification metrics also read as mappings of
-their flat columns (``record["cost"]``, ``metrics["rms_e_late"]``), the names the files use.
+A history record, a frontier check, the verification metrics, a screened candidate, a
+candidate's check and a method's check also read as mappings of their flat columns (``record["cost"]``, ``metrics["rms_e_late"]``), the names the files use.
 
 Records read from older files give back the dict they were read from: a file that lacks a key
 of today's form, or orders its keys otherwise, is written back with its own keys in its own
-order (``layout``), and keys this version does not know are kept (``extra``).
+order (``layout``), and keys this version does not know are kept (``extra``). A file of a
+newer format than this version reads is refused (`file_format`).
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import re
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import torch
 
@@ -43,20 +48,25 @@ if TYPE_CHECKING:
 __all__ = [
     "ARTIFACT_FORMAT",
     "CHECKPOINT_FORMAT",
+    "CandidateCheck",
     "ComparisonColumn",
     "FailedIterate",
     "FrontierBracket",
     "FrontierCheck",
     "FrontierSkipped",
     "IterationRecord",
+    "MethodCheck",
     "PhaseNote",
+    "RandomSearchRecord",
     "RandomSearchState",
     "RunArtifact",
+    "ScreenedCandidate",
     "Source",
     "SourceKind",
     "StopReason",
     "Stopped",
     "VerificationMetrics",
+    "file_format",
     "frontier_from_dict",
 ]
 
@@ -64,6 +74,20 @@ __all__ = [
 ARTIFACT_FORMAT = 1
 #: The format number of checkpoint.pt (`tuning.run.JobState`); checkpoints without one are of format 0.
 CHECKPOINT_FORMAT = 1
+
+
+def file_format(data: Mapping[str, Any], newest: int, what: str, fix: str,
+                error: type[Exception] = ValueError) -> int:
+    """The format number of a file's dict ("format"; 0 where it has none).
+
+    Refused with `error` where it is no int or newer than `newest`: the message is `what` with
+    ``{fmt}`` the number as written (e.g. "gains.json format {fmt} is"), then "newer than this
+    version reads (newest); " and `fix`.
+    """
+    fmt = data.get("format", 0)
+    if not isinstance(fmt, int) or fmt > newest:
+        raise error(f"{what.format(fmt=repr(fmt))} newer than this version reads ({newest}); {fix}")
+    return fmt
 
 
 def _entry_type() -> type[CheckEntry]:
@@ -473,25 +497,85 @@ class VerificationMetrics(_Columns):
 
 # ---------------------------------------------------------------------------- the random search
 @dataclass(frozen=True, kw_only=True)
-class RandomSearchState:
-    """The random-search baseline's pick and bookkeeping, as the checkpoint and gains.json hold it
-    (`tuning.random_search.RandomSearchResult` with its gains in their JSON form)."""
+class ScreenedCandidate(_Columns):
+    """One random-search candidate on the minibatch noise.
 
-    gains: Mapping[str, Any]
+    Attributes:
+        index: its place in draw order, from 0.
+        cost: its minibatch cost (tuning.cost.cost's total).
+        violation_fraction: the share of its minibatch paths that violate a bound.
+        gains: the design's entries (GainSpace.describe: name -> value).
+    """
+
+    index: int
+    cost: float
+    violation_fraction: float
+    gains: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON row: index, cost, violation_fraction, then the gains' entries."""
+        return {"index": self.index, "cost": self.cost, "violation_fraction": self.violation_fraction,
+                **dict(self.gains)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class CandidateCheck(_Columns):
+    """The check of a shortlisted random-search candidate: its index (ScreenedCandidate.index) and check."""
+
+    index: int
+    check: CheckEntry
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON row: index, then the check's fields (CheckEntry.to_dict)."""
+        return {"index": self.index, **self.check.to_dict()}
+
+
+_G = TypeVar("_G")
+_C = TypeVar("_C")
+_K = TypeVar("_K")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RandomSearchRecord(Generic[_G, _C, _K]):
+    """The random-search baseline's pick and bookkeeping, with its gains of type G, its candidates'
+    rows of type C and its checks' rows of type K (typed in the result, JSON forms in the state).
+
+    Attributes:
+        gains: the best candidate passing the check (else the least violating checked one).
+        passed_check: whether it passed.
+        source: "candidate j of N".
+        candidates: one row per candidate, in draw order.
+        checks: one row per shortlisted candidate's check.
+        paths_each: minibatch paths per candidate.
+        budget_path_steps: path-steps simulated on the minibatch (candidates x paths_each x steps).
+        wall_s: seconds the search took.
+    """
+
+    gains: _G
     passed_check: bool
     source: str
-    candidates: Sequence[Mapping[str, Any]]
-    checks: Sequence[Mapping[str, Any]]
+    candidates: Sequence[_C]
+    checks: Sequence[_K]
     paths_each: int
     budget_path_steps: int
     wall_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class RandomSearchState(RandomSearchRecord[Mapping[str, Any], Mapping[str, Any], Mapping[str, Any]]):
+    """The random-search baseline's pick and bookkeeping, as the checkpoint and gains.json hold it
+    (`tuning.random_search.RandomSearchResult` with its gains and rows in their JSON forms)."""
+
     layout: tuple[str, ...] = field(default=(), compare=False, repr=False)
 
     @classmethod
-    def of(cls, result: Any, gains: Mapping[str, Any]) -> RandomSearchState:
+    def of(cls, result: RandomSearchRecord[Any, ScreenedCandidate, CandidateCheck],
+           gains: Mapping[str, Any]) -> RandomSearchState:
         """The state of a RandomSearchResult, with `gains` its gains in their JSON form."""
-        names = {f.name for f in fields(cls)} - {"gains", "layout"}
-        return cls(gains=gains, **{f.name: getattr(result, f.name) for f in fields(result) if f.name in names})
+        rows = {"gains": gains, "candidates": [c.to_dict() for c in result.candidates],
+                "checks": [c.to_dict() for c in result.checks]}
+        return cls(**{f.name: rows[f.name] if f.name in rows else getattr(result, f.name)
+                      for f in fields(RandomSearchRecord)})
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: copy.deepcopy(getattr(self, f.name)) for f in fields(self) if f.name != "layout"}
@@ -505,6 +589,37 @@ class RandomSearchState:
         names = {f.name for f in fields(cls)} - {"layout"}
         st = cls(**{k: copy.deepcopy(v) for k, v in data.items() if k in names})
         return replace(st, layout=_layout(data, st.to_dict()))
+
+
+# ---------------------------------------------------------------------------- runs of the tuner benchmark
+@dataclass(frozen=True, kw_only=True)
+class MethodCheck(_Columns):
+    """One check of a tuner's or a baseline's run (`tuning.baselines.MethodRun.checks`).
+
+    Attributes:
+        check: the check under the tuner's pass rule.
+        source: where the candidate came from ("start", "iteration 17", "candidate 4", ...).
+        spent: a baseline's path-steps simulated up to and including this check (None: the tuner's check).
+        barrier_onset, penalty_scale: a baseline's minibatch cost q0 and weight factor at the check
+            (None: the tuner's check).
+        minibatch_cost: a baseline candidate's minibatch cost (None: the start, or the tuner's check).
+    """
+
+    check: CheckEntry
+    source: str
+    spent: int | None = None
+    barrier_onset: float | None = None
+    penalty_scale: float | None = None
+    minibatch_cost: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON row: the check's fields (CheckEntry.to_dict), source, then those of spent,
+        barrier_onset, penalty_scale, minibatch_cost that are not None."""
+        out = {**self.check.to_dict(), "source": self.source}
+        for name in ("spent", "barrier_onset", "penalty_scale", "minibatch_cost"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        return out
 
 
 # ---------------------------------------------------------------------------- gains.json
@@ -597,10 +712,7 @@ class RunArtifact:
         """The artifact of a gains.json written by cfc-tune (any format up to ARTIFACT_FORMAT)."""
         from .verify import VerificationReport
 
-        fmt = data.get("format", 0)
-        if not isinstance(fmt, int) or fmt > ARTIFACT_FORMAT:
-            raise ValueError(f"gains.json format {fmt!r} is newer than this version reads ({ARTIFACT_FORMAT}); "
-                             "update the package")
+        fmt = file_format(data, ARTIFACT_FORMAT, "gains.json format {fmt} is", "update the package")
         missing = [k for k in _ARTIFACT_KEYS if k not in data]
         if missing:
             raise ValueError(f"not a cfc-tune gains.json: it lacks {', '.join(missing)}")

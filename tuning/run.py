@@ -38,7 +38,7 @@ from .fingerprint import describe_differences
 from .io import atomic_write_text, jsonable, load_checkpoint, save_checkpoint, write_csv, write_json
 from .checks import CheckEntry, choose_start
 from .ledger import ledgers_in
-from .optimise import TuneResult, TuningInterrupted, tune
+from .optimise import TuneResult, TunerState, TuningInterrupted, tune
 from .records import (
     CHECKPOINT_FORMAT,
     ComparisonColumn,
@@ -46,6 +46,7 @@ from .records import (
     PhaseNote,
     RandomSearchState,
     RunArtifact,
+    file_format,
 )
 from .select import FinalOutcome, select_and_verify
 from .settings import TunerSettings, minibatch_horizon
@@ -64,6 +65,7 @@ __all__ = [
     "JobResult",
     "JobState",
     "RunError",
+    "ScenarioInfo",
     "StartChoice",
     "TuneJob",
     "gains_payload",
@@ -92,6 +94,30 @@ def gains_payload(gains: Gains | Design, variant: ControllerVariant | None = Non
     if d["zeta_m"] is None:
         d["zeta_m"] = float(default_zeta_m(gains.zeta.detach().to(torch.float64)))
     return d
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenarioInfo:
+    """How a job was given its scenario (`tuning.job.resolve_scenario`), as gains.json records it.
+
+    One of preset and config is set for a job made from a request; all None: not recorded (a job
+    made in code).
+
+    Attributes:
+        preset: the --preset name; None where a config gives the scenario.
+        config: the --config file, as given; None for a preset.
+        variant: the --variant the request selects (a name); None: not given.
+    """
+
+    preset: str | None = None
+    config: str | None = None
+    variant: str | None = None
+
+    def to_dict(self) -> dict[str, str]:
+        """The set entries in the order preset, config, variant: the keys of gains.json's "scenario"
+        entry between its "name" and "t_final"."""
+        return {k: v for k, v in (("preset", self.preset), ("config", self.config), ("variant", self.variant))
+                if v is not None}
 
 
 @dataclass
@@ -125,7 +151,7 @@ class TuneJob:
     random_search: int = 0
     start_candidates: dict[str, Gains] = field(default_factory=dict)
     command: list[str] = field(default_factory=list)
-    scenario_info: dict[str, Any] = field(default_factory=dict)
+    scenario_info: ScenarioInfo = field(default_factory=ScenarioInfo)
 
     def fingerprint(self) -> dict[str, Any]:
         """What must match for --resume to continue this job: everything the result depends on.
@@ -193,7 +219,9 @@ class JobState:
         job: the job's fingerprint (a resume must match it).
         phase: the last phase completed ("tuning" while the tuner runs).
         start_choice: the start chosen among the candidates (None: not chosen yet, or no candidates).
-        tuner: the tuner's state (tuning.optimise.TunerState.to_dict), None before the first save.
+        tuner: the tuner's state in its checkpoint form (tuning.optimise.TunerState.to_dict), None
+            before the first save; read back (TunerState.from_dict) when the tuner resumes, so that a
+            finished run whose tuner state is of an older format still reprints its result.
         random_search: the baseline's pick and bookkeeping, None before it ran.
         final: the content of gains.json once done.
 
@@ -218,10 +246,8 @@ class JobState:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> JobState:
-        fmt = d.get("format", 0)
-        if not isinstance(fmt, int) or fmt > CHECKPOINT_FORMAT:
-            raise RunError(f"the checkpoint is of format {fmt!r}, newer than this version reads ({CHECKPOINT_FORMAT}); "
-                           "update the package, or pick a new --out")
+        file_format(d, CHECKPOINT_FORMAT, "the checkpoint is of format {fmt},",
+                    "update the package, or pick a new --out", error=RunError)
         sc, final = d.get("start_choice"), d.get("final")
         return cls(job=d.get("job"), phase=d.get("phase"), tuner=d.get("tuner"),
                    random_search=RandomSearchState.from_dict(d.get("random_search")),
@@ -436,13 +462,14 @@ def _choose_start(job: TuneJob, store: _Store,
 
 def _tune(job: TuneJob, space: GainSpace, start_check: CheckEntry | None, store: _Store,
           progress: Callable | None, notes: Callable[[PhaseNote], None] | None) -> TuneResult:
-    def on_state(state: dict[str, Any]) -> None:
-        store.state.tuner = state
+    def on_state(state: TunerState) -> None:
+        store.state.tuner = state.to_dict()
         store.save()
 
+    resume = None if store.state.tuner is None else TunerState.from_dict(store.state.tuner)
     try:
         result = tune(job.scenario, space, settings=job.settings, weights=job.weights, verification=job.verification,
-                      resume=store.state.tuner, checkpoint=on_state, callback=progress, start_check=start_check,
+                      resume=resume, checkpoint=on_state, callback=progress, start_check=start_check,
                       notes=notes)
     except TuningInterrupted as exc:
         raise store.interrupted(exc.iteration) from None
@@ -487,7 +514,7 @@ def _artifact(job: TuneJob, space: GainSpace, result: TuneResult, outcome: Final
     mb_horizon, mb_dt = minibatch_horizon(job.scenario, job.settings)
     t_final = job.verification.t_final or job.scenario.t_final
     return RunArtifact(
-        scenario={"name": job.scenario.name, **job.scenario_info, "t_final": t_final,
+        scenario={"name": job.scenario.name, **job.scenario_info.to_dict(), "t_final": t_final,
                   "dt": job.verification.dt or job.scenario.dt, "feasibility": job.scenario.feasibility(t_final),
                   "notes": job.scenario.notes},
         gains=gains_payload(outcome.gains, variant),

@@ -44,7 +44,7 @@ import math
 import textwrap
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,7 +58,11 @@ from .seeds import seed_for
 
 __all__ = [
     "METRICS",
+    "MetricSensitivity",
+    "MetricValue",
+    "ParameterSensitivity",
     "SensitivityError",
+    "SensitivityReport",
     "SensitivitySettings",
     "barrier_base",
     "check_inputs",
@@ -355,6 +359,188 @@ def _fd_group(scenario: Scenario, base: dict[str, torch.Tensor], params: Sequenc
 
 
 # ---------------------------------------------------------------------------- the report
+#: ``estimate_from`` of a row: the reported estimate is autodiff's, or the central difference's.
+AUTODIFF = "autodiff"
+CENTRAL = "central difference"
+
+#: A confidence interval (lo, hi) of an estimate; None for a bound that is not finite.
+Interval = tuple[float | None, float | None]
+
+
+def _interval(value: Sequence[float | None]) -> Interval:
+    lo, hi = value
+    return lo, hi
+
+
+@dataclass(frozen=True, kw_only=True)
+class MetricValue:
+    """One metric at the gains, pooled over the groups.
+
+    Attributes:
+        value: the metric (None where it is not finite, e.g. no path tracked).
+        ci: its jackknife interval at the report's confidence.
+    """
+
+    value: float | None
+    ci: Interval
+
+    def to_dict(self) -> dict[str, object]:
+        """{"value": value, "ci": [lo, hi]}."""
+        return {"value": self.value, "ci": list(self.ci)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MetricValue:
+        """{"value": value, "ci": [lo, hi]} as `to_dict` writes it."""
+        return cls(value=data["value"], ci=_interval(data["ci"]))
+
+
+@dataclass(frozen=True, kw_only=True)
+class MetricSensitivity:
+    """d metric / d log p of one parameter for one metric, by both estimators on the same noise.
+
+    Values are in units of the metric per unit of log p; None where not finite.
+
+    Attributes:
+        estimate, ci: the reported estimate and its interval (the central difference's on a row
+            estimated from it, else autodiff's).
+        autodiff, autodiff_ci: the pathwise gradient and its interval.
+        fd, fd_ci: the central difference and its interval.
+        agree: whether the two intervals overlap (None where undefined, or where both estimates
+            lie below the central difference's resolution).
+    """
+
+    estimate: float | None
+    ci: Interval
+    autodiff: float | None
+    autodiff_ci: Interval
+    fd: float | None
+    fd_ci: Interval
+    agree: bool | None
+
+    def to_dict(self, name: str) -> dict[str, object]:
+        """The row's entries for metric `name`: name, name_ci, name_autodiff, name_autodiff_ci,
+        name_fd, name_fd_ci, name_agree (intervals as [lo, hi])."""
+        return {name: self.estimate, f"{name}_ci": list(self.ci),
+                f"{name}_autodiff": self.autodiff, f"{name}_autodiff_ci": list(self.autodiff_ci),
+                f"{name}_fd": self.fd, f"{name}_fd_ci": list(self.fd_ci), f"{name}_agree": self.agree}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], name: str) -> MetricSensitivity:
+        """Metric `name`'s entries of a row as `to_dict` writes them."""
+        return cls(estimate=data[name], ci=_interval(data[f"{name}_ci"]),
+                   autodiff=data[f"{name}_autodiff"], autodiff_ci=_interval(data[f"{name}_autodiff_ci"]),
+                   fd=data[f"{name}_fd"], fd_ci=_interval(data[f"{name}_fd_ci"]), agree=data[f"{name}_agree"])
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParameterSensitivity:
+    """One design parameter's row of the report.
+
+    Attributes:
+        value: the parameter's value at the gains (kb_i: the offset of its bound).
+        estimate_from: AUTODIFF or CENTRAL (ζ, ζ_m): whose estimate each metric reports.
+        metrics: per metric, in METRICS order (a report read back may hold fewer), its estimates.
+    """
+
+    value: float
+    estimate_from: str
+    metrics: Mapping[str, MetricSensitivity]
+
+    def to_dict(self) -> dict[str, object]:
+        """{"value", "estimate_from", then per metric M: M, M_ci, M_autodiff, M_autodiff_ci, M_fd,
+        M_fd_ci, M_agree}."""
+        out: dict[str, object] = {"value": self.value, "estimate_from": self.estimate_from}
+        for name, cell in self.metrics.items():
+            out.update(cell.to_dict(name))
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ParameterSensitivity:
+        """A row as `to_dict` writes it; the metrics of METRICS it has entries for."""
+        return cls(value=data["value"], estimate_from=data["estimate_from"],
+                   metrics={m: MetricSensitivity.from_dict(data, m) for m in METRICS if m in data})
+
+
+@dataclass(frozen=True, kw_only=True)
+class SensitivityReport:
+    """What `sensitivity` returns and cfc-sensitivity writes (`to_dict`: the JSON).
+
+    Attributes:
+        scenario: the scenario's name.
+        gains: the gains the sensitivities are taken at.
+        paths, groups: paths in all, and G, the groups they ran in.
+        group_sizes: paths per group, (G,).
+        seeds: each group's noise seed, (G,).
+        t_final, dt: horizon and step, s.
+        fd_step: h of the central differences, in log p.
+        risk_tau: τ of the risk measure's soft hinge.
+        confidence: the intervals' level.
+        failed_paths: paths that failed (left out of the integral metrics).
+        engine: the simulation engine that ran.
+        wall_s: seconds the estimation took.
+        definitions: the metrics', the sensitivities' and the agreement flag's definitions, in words.
+        metrics: per metric, in METRICS order, its value at the gains.
+        sensitivity: per parameter label (c_1, ..., zeta[, zeta_m], kb_1, ..., k_I, ...), its row.
+        gains_file, command, warnings: the gains file, the command line and the infeasibility
+            notes of a cfc-sensitivity run (None: not a command's report; not written).
+    """
+
+    scenario: str
+    gains: Gains
+    paths: int
+    groups: int
+    group_sizes: tuple[int, ...]
+    seeds: tuple[int, ...]
+    t_final: float
+    dt: float
+    fd_step: float
+    risk_tau: float
+    confidence: float
+    failed_paths: int
+    engine: str
+    wall_s: float
+    definitions: Mapping[str, str]
+    metrics: Mapping[str, MetricValue]
+    sensitivity: Mapping[str, ParameterSensitivity]
+    gains_file: str | None = None
+    command: str | None = None
+    warnings: tuple[str, ...] | None = None
+
+    def to_dict(self) -> dict[str, object]:
+        """The JSON object: the fields in order (gains as `Gains.to_dict`, tuples as lists), the
+        last three only where set."""
+        out: dict[str, object] = {
+            "scenario": self.scenario, "gains": self.gains.to_dict(), "paths": self.paths, "groups": self.groups,
+            "group_sizes": list(self.group_sizes), "seeds": list(self.seeds), "t_final": self.t_final,
+            "dt": self.dt, "fd_step": self.fd_step, "risk_tau": self.risk_tau, "confidence": self.confidence,
+            "failed_paths": self.failed_paths, "engine": self.engine, "wall_s": self.wall_s,
+            "definitions": dict(self.definitions),
+            "metrics": {name: v.to_dict() for name, v in self.metrics.items()},
+            "sensitivity": {label: row.to_dict() for label, row in self.sensitivity.items()},
+        }
+        for key in ("gains_file", "command"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        if self.warnings is not None:
+            out["warnings"] = list(self.warnings)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> SensitivityReport:
+        """A report from its JSON object (`to_dict`, or a cfc-sensitivity JSON file read back)."""
+        warnings = d.get("warnings")
+        return cls(
+            scenario=d["scenario"], gains=Gains.from_dict(d["gains"]), paths=d["paths"], groups=d["groups"],
+            group_sizes=tuple(d["group_sizes"]), seeds=tuple(d["seeds"]), t_final=d["t_final"], dt=d["dt"],
+            fd_step=d["fd_step"], risk_tau=d["risk_tau"], confidence=d["confidence"],
+            failed_paths=d["failed_paths"], engine=d["engine"], wall_s=d["wall_s"],
+            definitions=dict(d["definitions"]),
+            metrics={name: MetricValue.from_dict(v) for name, v in d["metrics"].items()},
+            sensitivity={label: ParameterSensitivity.from_dict(row) for label, row in d["sensitivity"].items()},
+            gains_file=d.get("gains_file"), command=d.get("command"),
+            warnings=None if warnings is None else tuple(warnings))
+
+
 def _gradient_estimator(k: int, T: float, Tl: float) -> Callable[[torch.Tensor], torch.Tensor]:
     """Pooled [sums (6), d sums (k*4)] -> d metric / d log p (k*5): the chain rule through the
     metrics as functions of the pooled sums (their Jacobian, by autodiff of `_metrics_of`)."""
@@ -379,7 +565,7 @@ def _fd_estimator(k: int, h: float, T: float, Tl: float) -> Callable[[torch.Tens
 
 
 def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings = SensitivitySettings(), *,
-                progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+                progress: Callable[[int, int], None] | None = None) -> SensitivityReport:
     """d metric / d log p for every design parameter, by autodiff and central differences.
 
     Args:
@@ -390,11 +576,11 @@ def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings 
         progress: called as progress(calls_done, calls_total) after each simulate call (2 per group).
 
     Returns:
-        A JSON-ready dict: ``sensitivity`` maps each label (c_1, ..., zeta[, zeta_m], kb_1, ...,
-        k_I, ...) to {"value": gain, "estimate_from": "autodiff" | "central difference", and per
-        metric M in METRICS: M (the estimate), M_ci [lo, hi], M_autodiff, M_autodiff_ci, M_fd,
-        M_fd_ci, and M_agree (whether the two intervals overlap)};
-        ``metrics`` the METRICS at the gains with intervals; and the settings used.
+        The SensitivityReport: ``sensitivity`` maps each label (c_1, ..., zeta[, zeta_m], kb_1,
+        ..., k_I, ...) to its ParameterSensitivity (the gain, which estimator it reports and, per
+        metric in METRICS, both estimates with their intervals and whether these overlap);
+        ``metrics`` the METRICS at the gains with intervals; and the settings used. Its
+        ``to_dict()`` is the JSON that cfc-sensitivity writes.
     """
     s = settings
     check_inputs(scenario, gains)
@@ -409,15 +595,14 @@ def sensitivity(scenario: Scenario, gains: Gains, settings: SensitivitySettings 
     fd = [t.reshape(k, q) for t in jackknife(fd_groups, _fd_estimator(k, s.fd_step, T, Tl), s.confidence)]
     mets = jackknife(grad_groups[:, :len(SUMS)], lambda v: _metrics_of(v, T, Tl), s.confidence)
     n_ok, n = (float(grad_groups[:, SUMS.index(name)].sum()) for name in ("tracked", "paths"))
-    return {
-        "scenario": scenario.name, "gains": gains.to_dict(), "paths": s.paths, "groups": len(seeds),
-        "group_sizes": s.group_sizes(), "seeds": seeds, "t_final": T, "dt": res.dt, "fd_step": s.fd_step,
-        "risk_tau": s.risk_tau, "confidence": s.confidence, "failed_paths": int(n - n_ok),
-        "engine": str(res.engine), "wall_s": time.perf_counter() - t0, "definitions": DEFINITIONS,
-        "metrics": {name: {"value": _num(mets[0][j]), "ci": [_num(mets[1][j]), _num(mets[2][j])]}
-                    for j, name in enumerate(METRICS)},
-        "sensitivity": _table(params, ad, fd, mets[0], s.fd_step),
-    }
+    return SensitivityReport(
+        scenario=scenario.name, gains=gains, paths=s.paths, groups=len(seeds), group_sizes=tuple(s.group_sizes()),
+        seeds=tuple(seeds), t_final=T, dt=res.dt, fd_step=s.fd_step, risk_tau=s.risk_tau, confidence=s.confidence,
+        failed_paths=int(n - n_ok), engine=str(res.engine), wall_s=time.perf_counter() - t0, definitions=DEFINITIONS,
+        metrics={name: MetricValue(value=_num(mets[0][j]), ci=(_num(mets[1][j]), _num(mets[2][j])))
+                 for j, name in enumerate(METRICS)},
+        sensitivity=_table(params, ad, fd, mets[0], s.fd_step),
+    )
 
 
 DEFINITIONS = {
@@ -463,20 +648,21 @@ def _num(x: torch.Tensor) -> float | None:
 
 
 def _table(params: Sequence[Parameter], ad: list[torch.Tensor], fd: list[torch.Tensor], metrics: torch.Tensor,
-           h: float) -> dict[str, dict[str, Any]]:
+           h: float) -> dict[str, ParameterSensitivity]:
     """{label: row} from the (estimate, lo, hi) triples of both estimators, each (k, len(METRICS))."""
-    table: dict[str, dict[str, Any]] = {}
+    table: dict[str, ParameterSensitivity] = {}
     for j, p in enumerate(params):
         use_fd = p.field in SWITCHING
-        row: dict[str, Any] = {"value": p.value, "estimate_from": "central difference" if use_fd else "autodiff"}
+        cells: dict[str, MetricSensitivity] = {}
         for q, name in enumerate(METRICS):
-            a = (_num(ad[0][j, q]), [_num(ad[1][j, q]), _num(ad[2][j, q])])
-            f = (_num(fd[0][j, q]), [_num(fd[1][j, q]), _num(fd[2][j, q])])
-            row[name], row[f"{name}_ci"] = f if use_fd else a
-            row[f"{name}_autodiff"], row[f"{name}_autodiff_ci"] = a
-            row[f"{name}_fd"], row[f"{name}_fd_ci"] = f
-            row[f"{name}_agree"] = _agree(a, f, _resolution(metrics[METRICS.index(_SCALE.get(name, name))], h))
-        table[p.label] = row
+            a = (_num(ad[0][j, q]), (_num(ad[1][j, q]), _num(ad[2][j, q])))
+            f = (_num(fd[0][j, q]), (_num(fd[1][j, q]), _num(fd[2][j, q])))
+            estimate, ci = f if use_fd else a
+            cells[name] = MetricSensitivity(
+                estimate=estimate, ci=ci, autodiff=a[0], autodiff_ci=a[1], fd=f[0], fd_ci=f[1],
+                agree=_agree(a, f, _resolution(metrics[METRICS.index(_SCALE.get(name, name))], h)))
+        table[p.label] = ParameterSensitivity(value=p.value, estimate_from=CENTRAL if use_fd else AUTODIFF,
+                                              metrics=cells)
     return table
 
 
@@ -493,7 +679,7 @@ def _resolution(metric: torch.Tensor, h: float) -> float:
     return RESOLUTION * v / h if math.isfinite(v) else math.inf
 
 
-def _agree(ad: tuple, fd: tuple, resolution: float) -> bool | None:
+def _agree(ad: tuple[float | None, Interval], fd: tuple[float | None, Interval], resolution: float) -> bool | None:
     """Whether the two 95 % intervals overlap; None when undefined or when both estimates and the
     central difference's interval lie below its resolution (e.g. γ_i, whose effect is below round-off)."""
     (a, a_ci), (f, f_ci) = ad, fd
@@ -528,46 +714,46 @@ def _value(v: float | None) -> str:
     return f"{mantissa}e{int(exponent)}"
 
 
-def _cell(row: dict[str, Any], name: str) -> str:
+def _cell(cell: MetricSensitivity) -> str:
     """'estimate±half-width' of the 95 % interval, then '!' where the two estimates disagree (else ' ')."""
-    lo, hi = row[f"{name}_ci"]
+    lo, hi = cell.ci
     half = None if lo is None or hi is None else (hi - lo) / 2
-    mark = "!" if row[f"{name}_agree"] is False else " "
-    return f"{_sci(row[name], 3, sign=True)}±{_sci(half, 1)}{mark}"
+    mark = "!" if cell.agree is False else " "
+    return f"{_sci(cell.estimate, 3, sign=True)}±{_sci(half, 1)}{mark}"
 
 
-def format_table(report: dict[str, Any]) -> str:
+def format_table(report: SensitivityReport) -> str:
     """The report as a table of at most WIDTH columns: per parameter its value and, per metric, the
     estimate ± the half-width of its interval, marked '!' where the two estimators disagree; then the
     metrics at the gains. Both estimates and their intervals are in the report (the JSON)."""
-    names = [m for m in METRICS if m in report["metrics"]]  # a report of fewer metrics prints those
-    rows = report["sensitivity"]
-    labels = {k: k + ("*" if r["estimate_from"] == "central difference" else "") for k, r in rows.items()}
-    cells = {k: [_cell(r, m) for m in names] for k, r in rows.items()}
+    names = [m for m in METRICS if m in report.metrics]  # a report of fewer metrics prints those
+    rows = report.sensitivity
+    labels = {k: k + ("*" if r.estimate_from == CENTRAL else "") for k, r in rows.items()}
+    cells = {k: [_cell(r.metrics[m]) for m in names] for k, r in rows.items()}
     heads = [f"d {m}" for m in names]
     wl = max(len("param"), *(len(v) for v in labels.values()))
-    wv = max(len("value"), *(len(_value(r["value"])) for r in rows.values()))
+    wv = max(len("value"), *(len(_value(r.value)) for r in rows.values()))
     wc = [max(len(heads[q]), *(len(c[q]) for c in cells.values())) for q in range(len(names))]
     head = f"{'param':<{wl}} {'value':>{wv}}  " + " ".join(f"{h:<{w}}" for h, w in zip(heads, wc, strict=True))
     lines = [head.rstrip(), "-" * len(head.rstrip())]
     for k, r in rows.items():
-        line = f"{labels[k]:<{wl}} {_value(r['value']):>{wv}}  " + " ".join(
+        line = f"{labels[k]:<{wl}} {_value(r.value):>{wv}}  " + " ".join(
             f"{c:<{w}}" for c, w in zip(cells[k], wc, strict=True))
         lines.append(line.rstrip())
     return "\n".join(lines + ["", *_notes(report, names)])
 
 
-def _notes(report: dict[str, Any], names: list[str]) -> list[str]:
+def _notes(report: SensitivityReport, names: list[str]) -> list[str]:
     legend = ("d M: d M / d log p, the estimate ± the half-width of its 95 % interval; by autodiff (pathwise "
               "gradient), but on rows marked * (zeta, zeta_m) by central difference (autodiff ignores the filter's "
               "sign() switching). ! after an entry: the intervals of autodiff and of the central difference on "
               "the same noise do not overlap (autodiff misses how switching instants move; the central difference "
               "is then the better estimate). Both estimates and their intervals are in the JSON.")
-    run = (f"{report['paths']} paths of {report['t_final']:g} s in {report['groups']} groups (one noise seed each), "
-           f"central-difference step {report['fd_step']:g} in log p, risk tau {report['risk_tau']:g}; "
-           f"{report['failed_paths']} paths failed")
-    at = [f"  {name} {_value(v['value'])} [{_value(v['ci'][0])}, {_value(v['ci'][1])}]"
-          for name, v in ((m, report["metrics"][m]) for m in names)]
+    run = (f"{report.paths} paths of {report.t_final:g} s in {report.groups} groups (one noise seed each), "
+           f"central-difference step {report.fd_step:g} in log p, risk tau {report.risk_tau:g}; "
+           f"{report.failed_paths} paths failed")
+    at = [f"  {name} {_value(v.value)} [{_value(v.ci[0])}, {_value(v.ci[1])}]"
+          for name, v in ((m, report.metrics[m]) for m in names)]
     return [*textwrap.wrap(legend, WIDTH), "at the gains:", *at, *textwrap.wrap(run, WIDTH)]
 
 

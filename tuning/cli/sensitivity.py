@@ -10,7 +10,6 @@ import dataclasses
 import shlex
 import sys
 from pathlib import Path
-from typing import Any
 
 import torch
 
@@ -21,7 +20,8 @@ from ..job import ScenarioRequest, feasible_scenario, gains_bound_reasons, load_
 from ..job import with_file_structure
 from ..process import allow_recompiles
 from ..seeds import SeedError, seed_for
-from ..sensitivity import SensitivityError, SensitivitySettings, check_inputs, format_table, sensitivity
+from ..sensitivity import SensitivityError, SensitivityReport, SensitivitySettings, check_inputs, format_table
+from ..sensitivity import sensitivity
 from .exits import fail, interrupted
 from .parsers import as_request, sensitivity_parser
 from .preflight import check_output_file, check_threads
@@ -53,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
         print("\ninterrupted", file=sys.stderr)
         return interrupted()
-    report.update(gains_file=str(args.gains), command=shlex.join(["cfc-sensitivity", *argv]), warnings=reasons)
+    report = dataclasses.replace(report, gains_file=str(args.gains), command=shlex.join(["cfc-sensitivity", *argv]),
+                                 warnings=tuple(reasons))
     print(format_table(report))
     _write(report, args.json, args.plot)
     return 0
@@ -82,8 +83,9 @@ def _inputs(args: argparse.Namespace) -> tuple[Scenario, Gains, SensitivitySetti
     scenario, _ = resolve_scenario(as_request(ScenarioRequest, args), cfg)
     if not args.gains.is_file():
         raise SensitivityError(f"{args.gains}: no such gains file; give a gains JSON (e.g. a cfc-tune gains.json)")
-    gains, meta = load_gains_file(args.gains, scenario.n)
-    scenario = with_file_structure(args.gains, meta, scenario)
+    file = load_gains_file(args.gains, scenario.n)
+    gains = file.gains
+    scenario = with_file_structure(file, scenario)
     settings = SensitivitySettings(paths=args.paths, groups=args.groups, t_final=scenario.t_final, dt=scenario.dt,
                                    fd_step=args.fd_step, risk_tau=args.risk_tau,
                                    seed=0 if args.seed is None else args.seed,
@@ -94,17 +96,17 @@ def _inputs(args: argparse.Namespace) -> tuple[Scenario, Gains, SensitivitySetti
     return scenario, gains, settings, reasons
 
 
-def _write(report: dict[str, Any], json_path: Path | None, plot_path: Path | None) -> None:
+def _write(report: SensitivityReport, json_path: Path | None, plot_path: Path | None) -> None:
     from ..io import write_json
 
     if json_path is not None:
-        write_json(json_path, report)
+        write_json(json_path, report.to_dict())
         print(f"wrote {json_path}")
     if plot_path is not None:
         from ..plots import plot_sensitivity
 
         plot_path.parent.mkdir(parents=True, exist_ok=True)
-        plot_sensitivity(report, plot_path)
+        plot_sensitivity(report.to_dict(), plot_path)
         print(f"wrote {plot_path}")
 
 
