@@ -26,8 +26,15 @@ import torch
 
 from cfc_torch import presets
 from cfc_torch._engine import _make_pure, pack_gains, pack_state, vjp_options
-from cfc_torch._step import StepConfig
-from cfc_torch.simulate import _initial_state, _signals
+from cfc_torch.simulate import _initial_state, _signals, _step_setup
+
+def mark_paths_dynamic(args: tuple) -> None:
+    """Mark the path dimension of a forward call's (S (D, P, M), Bm (2, P, M), sig, eps (M, r), G)
+    as a symbol (`torch._dynamo.maybe_mark_dynamic`): one graph for every path count."""
+    S, Bm, _, eps, _ = args
+    for t, d in ((S, 2), (Bm, 2), (eps, 0)):
+        torch._dynamo.maybe_mark_dynamic(t, d)
+
 
 def _options(text: str, field: str) -> dict:
     try:
@@ -50,6 +57,8 @@ def main() -> None:
     ap.add_argument("--a-vjp", help="JSON inductor options for A's VJP (default: the engine's)")
     ap.add_argument("--b-vjp")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--b-dynamic", action="store_true", help="compile B's forward with a symbolic path dimension "
+                    "(the engine's default) and A's specialised to --paths")
     ap.add_argument("--python-wrapper", action="store_true", help="inductor's Python wrapper (the fallback) instead of the C++ one")
     a = ap.parse_args()
     if a.paths < 1 or a.steps < 1 or a.repeats < 1:
@@ -57,21 +66,21 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     dtype = getattr(torch, a.dtype)
     sc = presets.paper_example_1()
-    cfg = StepConfig(scenario=sc, dt=sc.dt, barrier_onset=0.8, state_limit=1e6, brownian_bridge=False)
+    g, cfg, basis = _step_setup(sc, sc.paper_gains, 1, dtype, "cpu", dt=sc.dt, barrier_onset=0.8, state_limit=1e6,
+                                brownian_bridge=False)
     variants = {}
     engine_vjp = json.dumps(vjp_options(not a.python_wrapper))
     for name, fo, vo in (("A", a.a_fwd, a.a_vjp or engine_vjp), ("B", a.b_fwd, a.b_vjp or engine_vjp)):
         f, _, v = _make_pure(cfg)
         fopt = {"cpp_wrapper": not a.python_wrapper, **_options(fo, f"--{name.lower()}-fwd")}
         vopt = {"cpp_wrapper": not a.python_wrapper, "realize_reads_threshold": 1, **_options(vo, f"--{name.lower()}-vjp")}
-        variants[name] = (torch.compile(f, dynamic=False, fullgraph=True, options=fopt),
+        dyn = None if name == "B" and a.b_dynamic else False
+        variants[name] = (torch.compile(f, dynamic=dyn, fullgraph=True, options=fopt),
                           torch.compile(v, dynamic=False, fullgraph=True, options=vopt), fopt, vopt)
-    g = sc.paper_gains.broadcast(sc.n, dtype=dtype, device="cpu")
-    g = (*(t.t().unsqueeze(-1) for t in g[:4]), g[4], g[5])
-    S, Bm = pack_state(_initial_state(sc, 1, a.paths, dtype, "cpu"))
+    S, Bm = pack_state(_initial_state(sc, 1, a.paths, dtype, "cpu", g[8]))
     G = pack_gains(g).contiguous()
-    rows = min(a.steps, 1000)
-    sig = _signals(sc, rows, sc.dt, dtype, "cpu").unbind(0)
+    rows = max(min(a.steps, 1000), 50)
+    sig = _signals(sc, rows, sc.dt, basis, dtype, "cpu").unbind(0)
     eps = torch.randn(rows, a.paths, sc.plant.r, dtype=dtype, generator=torch.Generator().manual_seed(0)).unbind(0)
     cot, acc = torch.ones_like(S), torch.zeros_like(G)
     times = {k: ([], []) for k in variants}
@@ -80,9 +89,13 @@ def main() -> None:
         for k in range(50):  # away from the initial state, where many branches are flat
             S, Bm = fw(S, Bm, sig[k], eps[k], G)
         t0 = time.perf_counter()
-        outs = {k: vj(S, Bm, sig[0], eps[0], G, cot, acc) for k, (fw, vj, *_) in variants.items()}
-        for fw, *_ in variants.values():
-            fw(S, Bm, sig[0], eps[0], G)
+        outs = {}
+        for k, (fw, vj, *_) in variants.items():
+            outs[k] = vj(S, Bm, sig[0], eps[0], G, cot, acc)
+            args = (S.clone(), Bm.clone(), sig[0].clone(), eps[0].clone(), G.clone())
+            if k == "B" and a.b_dynamic:
+                mark_paths_dynamic(args)
+            fw(*args)
         print(f"compiled both variants in {time.perf_counter() - t0:.0f} s")
         with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
             for _ in range(a.repeats):

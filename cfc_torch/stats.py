@@ -216,5 +216,7 @@ def tail_k(n: int) -> int:
     """Exceedances `tail_exceedance` uses by default for n paths: max(10, n // 10).
 
     Measured on example 1 (benchmarks/risk_calibration.py, docs/risk_calibration.md): from 3,000
-    check paths, k = n/10 put the median estimate nearest the truth over rates 1e-4 to 1e-3."""
+    check paths over rates 1e-4 to 1e-3, k = n/10 errs high (median × 1.3 to × 1.8 of the truth)
+    with the narrowest scatter; k = n/25 has medians nearer the truth but underestimates by × 3
+    in one batch in ten."""
     return max(10, n // 10)
