@@ -113,7 +113,7 @@ def test_one_engine_serves_several_path_counts_and_strided_noise(scenario):
     # another number of paths, and noise that is not contiguous, must still pick the right graph.
     kw = dict(t_final=0.04, record_every=None)
     with torch.no_grad():
-        for M in (3, 5, 3):
+        for M in (PATHS, 5, PATHS):  # PATHS: the graph test_forward_values_agree compiles
             eps = C.make_noise(40, M, seed=M, dtype=torch.float64)
             strided = eps.transpose(0, 1).contiguous().transpose(0, 1)  # same values, other strides
             assert not strided.is_contiguous()
