@@ -76,6 +76,10 @@ def designs() -> dict[str, tuple[C.Scenario, C.Gains]]:
     return out
 
 
+#: The controller structures' group tags (ledger file names `<role>-<tag>.jsonl`).
+STRUCTURES = frozenset({"paper", "integral"})
+
+
 def groups(ds: dict[str, tuple[C.Scenario, C.Gains]]) -> list[list[str]]:
     """Design names grouped by controller structure (one population each)."""
     out: dict[object, list[str]] = {}
@@ -101,18 +105,19 @@ def _batch(ds, names, seed: int, paths: int, keep_ratios: bool) -> dict:
 
 
 def run_role(ds, out: Path, role: str, batches: int, paths: int, keep_ratios: bool,
-             simulate: bool = True) -> dict[str, list[dict]]:
-    """Simulate the role's batches the ledgers lack (unless not simulate), then read back up to
-    `batches` of them: {design: [per-batch record]}."""
+             simulate: bool = True, structures: frozenset[str] = STRUCTURES) -> dict[str, list[dict]]:
+    """Simulate the role's batches the ledgers lack (unless not simulate; only for the groups
+    named in `structures`), then read back up to `batches` of them: {design: [per-batch record]}."""
     per: dict[str, list[dict]] = {n: [] for n in ds}
     for names in groups(ds):
         tag = "integral" if ds[names[0]][0].options.variant is not None else "paper"
+        simulate_group = simulate and tag in structures
         key = {"benchmark": "risk_calibration", "role": role, "designs": {n: ds[n][1].to_dict() for n in names},
                "variant": None if ds[names[0]][0].options.variant is None else ds[names[0]][0].options.variant.to_dict(),
                "paths": paths, "run_seed": RUN_SEED, "keep_ratios": keep_ratios, "torch": torch.__version__,
                "cfc_torch": C.__version__}
         path = out / f"{role}-{tag}.jsonl"
-        if not simulate:  # read only (another process may be appending): complete lines, nothing truncated
+        if not simulate_group:  # read only (another process may be appending): complete lines, nothing truncated
             for rec in _read_complete(path, key)[:batches]:
                 for n in names:
                     per[n].append(rec["designs"][n])
@@ -200,13 +205,16 @@ def _read_complete(path: Path, key: dict) -> list[dict]:
 
 def estimators(W: list[float], n: int) -> dict[str, float]:
     """Each estimator's P(W >= 1) from one check batch's largest worst ratios (sorted, largest first)."""
-    k25, k10 = max(10, n // 25), max(10, n // 10)
+    k25 = max(10, n // 25)
     return {
         "exponential POT, k = n/25": rare_events.exponential_tail(W[: max(k25 + 1, sum(v >= 1 for v in W))], n, k=k25),
-        "GPD fitted shape, k = n/25": tail_exceedance(W, n, k=k25),
-        "GPD fitted shape, k = n/10": tail_exceedance(W, n, k=k10),
+        **{f"GPD fitted shape, k = n/{d}": tail_exceedance(W, n, k=max(10, n // d)) for d in GPD_DIVISORS},
         "plain fraction": sum(v >= 1 for v in W) / n,
     }
+
+
+#: The generalised Pareto estimator's exceedances k = n/d measured against each other.
+GPD_DIVISORS = (25, 20, 15, 10)
 
 
 def report(ds, truth: dict[str, list[dict]], checks: dict[str, list[dict]],
@@ -230,11 +238,21 @@ def report(ds, truth: dict[str, list[dict]], checks: dict[str, list[dict]],
         for est, vals in per_est.items():
             logs = sorted(math.log10(max(v, 1e-12) / rate) if rate > 0 else math.nan for v in vals)
             summary[est] = {"estimates": vals, "median_log10_ratio": _median(logs),
+                            "sd_log10_ratio": _sd(logs),
                             "spread_log10_ratio": [logs[len(logs) // 10], logs[-1 - len(logs) // 10]],
                             "median_ratio": 10 ** _median(logs)}
         rows[name] = {"truth": {"violations": k, "paths": n, "rate": rate, "ci95": [lo, hi]},
                       "check_batches": len(checks[name]), "check_paths": checks[name][0]["n"], "estimators": summary}
     return rows
+
+
+def _sd(xs: list[float]) -> float:
+    """Standard deviation (divisor len - 1) of the finite values, NaN with fewer than two."""
+    xs = [x for x in xs if math.isfinite(x)]
+    if len(xs) < 2:
+        return math.nan
+    m = sum(xs) / len(xs)
+    return math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1))
 
 
 def _median(xs: list[float]) -> float:
@@ -330,15 +348,22 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-importance-sampling", action="store_true", help="leave the importance sampler out")
     ap.add_argument("--roles", default="check,truth,is", help="which batches to simulate (the others are read from "
                     "the ledgers): check, truth, is (importance sampling); two processes can split them")
+    ap.add_argument("--structures", default="paper,integral",
+                    help="whose check and truth batches to simulate (the others are read): paper, integral")
     args = ap.parse_args(argv)
+    structures = frozenset(args.structures.split(","))
+    if not structures <= STRUCTURES:
+        ap.error(f"--structures {args.structures!r}: each must be one of {', '.join(sorted(STRUCTURES))}")
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     ds = designs()
     t0 = time.perf_counter()
     nb = math.ceil(args.truth_paths / args.batch)
     roles = set() if args.report_only else set(args.roles.split(","))
-    checks = run_role(ds, args.out, "check", args.batches, args.check_paths, keep_ratios=True, simulate="check" in roles)
-    truth = run_role(ds, args.out, "truth", nb, args.batch, keep_ratios=False, simulate="truth" in roles)
+    checks = run_role(ds, args.out, "check", args.batches, args.check_paths, keep_ratios=True, simulate="check" in roles,
+                      structures=structures)
+    truth = run_role(ds, args.out, "truth", nb, args.batch, keep_ratios=False, simulate="truth" in roles,
+                     structures=structures)
     sampled = None if args.no_importance_sampling else run_importance_sampling(ds, args.out, args.batches,
                                                                               args.check_paths, simulate="is" in roles)
     rows = report(ds, truth, checks, sampled)

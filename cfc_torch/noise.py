@@ -4,6 +4,11 @@ A seed fixes ε completely: it is drawn on the CPU in float64, in blocks of `BLO
 from one `torch.Generator`, then cast and moved. Same seed, same paths, on any device and
 in either dtype (up to the cast), however the simulation chunks its loop.
 
+A tuple of seeds (s_0, ..., s_{B-1}) splits the paths into B equal blocks of columns, block b
+drawn from its own generator seeded s_b: the ε of one simulation of B·m paths is then the ε of
+B simulations of m paths with those seeds, side by side. Verification uses this to run several
+of its noise batches in one call (tuning.verify, `VerificationSettings.noise_block`).
+
 `rng="device"` draws the same way with a generator on the simulation's device instead. On a
 GPU that is the only way to feed large path counts: the CPU draws ~50 million float64
 normals a second here (`torch.randn` with a generator, one core), so at 10^6 paths the
@@ -21,7 +26,7 @@ import torch
 
 from ._errors import NoiseError
 
-__all__ = ["BLOCK", "RNG_PLACES", "NoiseStream", "make_noise"]
+__all__ = ["BLOCK", "RNG_PLACES", "NoiseStream", "block_seeds", "make_noise"]
 
 BLOCK = 1000
 RNG_PLACES = ("cpu", "device")
@@ -48,12 +53,15 @@ class NoiseStream:
     out, also when the body raises (`close`).
     """
 
-    def __init__(self, paths: int, r: int, seed: int, *, dtype: torch.dtype, device: torch.device | str,
-                 rng: str = "cpu", steps: int | None = None, prefetch: bool = False) -> None:
-        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-            raise NoiseError(f"seed = {seed!r}; give a non-negative int")
+    def __init__(self, paths: int, r: int, seed: int | tuple[int, ...], *, dtype: torch.dtype,
+                 device: torch.device | str, rng: str = "cpu", steps: int | None = None,
+                 prefetch: bool = False) -> None:
+        seeds = block_seeds(seed)
         if not isinstance(paths, int) or isinstance(paths, bool) or paths < 1:
             raise NoiseError(f"n_paths = {paths!r}; give an int >= 1")
+        if paths % len(seeds):
+            raise NoiseError(f"n_paths = {paths} with {len(seeds)} seeds: one equal block of paths per seed, so give "
+                             f"a multiple of {len(seeds)} paths (or one seed)")
         if not isinstance(r, int) or isinstance(r, bool) or r < 1:
             raise NoiseError(f"r = {r!r}; give the number of Wiener channels, an int >= 1")
         if rng not in RNG_PLACES:
@@ -68,7 +76,7 @@ class NoiseStream:
         elif where.type == "cuda" and where.index is None:
             where = torch.device("cuda", torch.cuda.current_device())  # pin the GPU the generator lives on
         self._where = where
-        self._gen = torch.Generator(device=where).manual_seed(seed)
+        self._gens = [torch.Generator(device=where).manual_seed(b) for b in seeds]  # one per block of columns
         self._buf = torch.empty(0, paths, r, dtype=torch.float64, device=where)
         self._steps, self._taken = steps, 0
         self._lock = threading.Lock()  # held by whoever draws: the generator's blocks go out in order
@@ -90,9 +98,10 @@ class NoiseStream:
         """Draw the generator's blocks up to index `upto` (in whichever thread calls it)."""
         with self._lock:
             while self._drawn <= upto:
-                block = torch.randn(BLOCK, self.paths, self.r, generator=self._gen, dtype=torch.float64,
-                                    device=self._where)
-                self._ready[self._drawn] = block
+                cols = self.paths // len(self._gens)
+                parts = [torch.randn(BLOCK, cols, self.r, generator=g, dtype=torch.float64, device=self._where)
+                         for g in self._gens]
+                self._ready[self._drawn] = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
                 self._drawn += 1
 
     def _next_block(self) -> torch.Tensor:
@@ -155,7 +164,17 @@ class NoiseStream:
             pool.shutdown(wait=False, cancel_futures=True)
 
 
-def make_noise(steps: int, paths: int, r: int = 1, *, seed: int, dtype: torch.dtype = torch.float64,
+def block_seeds(seed: int | tuple[int, ...] | list[int]) -> tuple[int, ...]:
+    """The seeds of a stream's blocks of columns: (seed,) for one int, the tuple for several."""
+    seeds = (seed,) if isinstance(seed, int) and not isinstance(seed, bool) else seed
+    if not isinstance(seeds, (tuple, list)) or not seeds or not all(
+            isinstance(b, int) and not isinstance(b, bool) and b >= 0 for b in seeds):
+        raise NoiseError(f"seed = {seed!r}; give a non-negative int (or a non-empty tuple of them, one per "
+                         "equal block of paths)")
+    return tuple(seeds)
+
+
+def make_noise(steps: int, paths: int, r: int = 1, *, seed: int | tuple[int, ...], dtype: torch.dtype = torch.float64,
                device: torch.device | str = "cpu", rng: str = "cpu") -> torch.Tensor:
     """ε of shape (steps, paths, r), the same that `simulate(..., n_paths=paths, seed=seed, rng=rng)` draws."""
     return NoiseStream(paths, r, seed, dtype=dtype, device=device, rng=rng).take(steps)

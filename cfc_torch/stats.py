@@ -207,16 +207,17 @@ def _gpd_fit(y: torch.Tensor, cens: torch.Tensor, c: float) -> tuple[float, floa
 
 
 #: The scatter of the in-loop estimate: the standard deviation of log10(estimate / truth) over
-#: 3,000-path check batches, the largest over the designs with rates in 1e-4 .. 1e-3 measured by
-#: benchmarks/risk_calibration.py (docs/risk_calibration.md).
+#: 3,000-path check batches at a rate of 1.5e-4 (the widest of the designs with rates in
+#: 1e-4 .. 1e-3) on ten batches of benchmarks/risk_calibration.py; twenty batches give 0.39 there
+#: and 0.23 at 5e-4 (docs/risk_calibration.md).
 TAIL_LOG10_SPREAD = 0.35
 
 
 def tail_k(n: int) -> int:
     """Exceedances `tail_exceedance` uses by default for n paths: max(10, n // 10).
 
-    Measured on example 1 (benchmarks/risk_calibration.py, docs/risk_calibration.md): from 3,000
-    check paths over rates 1e-4 to 1e-3, k = n/10 errs high (median × 1.3 to × 1.8 of the truth)
-    with the narrowest scatter; k = n/25 has medians nearer the truth but underestimates by × 3
-    in one batch in ten."""
+    Measured on example 1 (benchmarks/risk_calibration.py, docs/risk_calibration.md, 20 check
+    batches of 3,000 paths per design): over rates 1e-4 to 1e-3 the median estimate is × 1.04 to
+    × 1.30 of the truth, with the narrowest scatter of k = n/25, n/20, n/15 and n/10 where the
+    tuner decides (0.39 decades at 1.5e-4, against 0.44-0.49 for the smaller k)."""
     return max(10, n // 10)

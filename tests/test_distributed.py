@@ -283,8 +283,8 @@ import tuning.verify
 from tuning import distributed
 from tuning.cost import CostWeights, cost
 V = sys.modules["tuning.verify"]
-real, calls = V._simulate_batch, []
-V._simulate_batch = lambda *a, **k: calls.append(k["batch"]) or real(*a, **k)
+real, calls = V._simulate_call, []
+V._simulate_call = lambda *a, **k: calls.extend(k["batches"]) or real(*a, **k)
 assert distributed.setup()
 out = {"rank": distributed.rank(), "world": distributed.world_size(), "reports": {}, "batches": {}}
 for name, (c, s) in CASES.items():
@@ -418,7 +418,7 @@ V = sys.modules["tuning.verify"]  # the module (the package's name `verify` is t
 from tuning.cli import tune_main, verify_main
 MODE = os.environ["FAULT_MODE"]
 FIRST_TRY = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") == "0"
-real, calls = V._simulate_batch, []
+real, calls = V._simulate_call, []
 def faulty(*a, **k):
     calls.append(1)
     if distributed.rank() == 1 and len(calls) == 2:
@@ -428,7 +428,7 @@ def faulty(*a, **k):
             import time
             time.sleep(3600)
     return real(*a, **k)
-V._simulate_batch = faulty
+V._simulate_call = faulty
 main = tune_main if os.environ.get("COMMAND") == "cfc-tune" else verify_main
 code = main(os.environ["ARGS"].split())
 sys.stdout = sys.__stdout__

@@ -14,6 +14,7 @@ import cfc_torch as C
 from tuning import plots
 from tuning.checks import CheckEntry
 from tuning.records import IterationRecord
+from tuning.sensitivity import MetricSensitivity, ParameterSensitivity, SensitivityReport
 from tuning.trajectories import record_designs, transient
 
 mpl_collections = pytest.importorskip("matplotlib.collections")
@@ -176,21 +177,27 @@ def test_history_value_that_a_log_axis_cannot_draw_is_a_gap():
     assert all(math.isnan(plots._positive(v)) for v in (0, -1.0, None, "x", math.inf, math.nan))
 
 
-def _sens_row(est_from: str, **metrics) -> dict:
-    row = {"value": 1.0, "estimate_from": est_from}
-    for name, (e, lo, hi) in metrics.items():
-        row[name], row[f"{name}_ci"] = e, [lo, hi]
-    return row
+def _sens_row(est_from: str, **metrics) -> ParameterSensitivity:
+    cells = {name: MetricSensitivity(estimate=e, ci=(lo, hi), autodiff=e, autodiff_ci=(lo, hi), fd=None,
+                                     fd_ci=(None, None), agree=None) for name, (e, lo, hi) in metrics.items()}
+    return ParameterSensitivity(value=1.0, estimate_from=est_from, metrics=cells)
+
+
+def _sens_report(rows: dict[str, ParameterSensitivity]) -> SensitivityReport:
+    return SensitivityReport(scenario="ex1", gains=C.presets.paper_example_1().paper_gains, paths=4, groups=2,
+                             group_sizes=(2, 2), seeds=(1, 2), t_final=0.2, dt=0.001, fd_step=0.05, risk_tau=0.1,
+                             confidence=0.95, failed_paths=0, engine="eager", wall_s=0.0, definitions={},
+                             metrics={}, sensitivity=rows)
 
 
 def test_sensitivity_bars_carry_their_intervals_and_mark_central_differences(tmp_path, saved):
-    report = {"scenario": "ex1", "paths": 4, "t_final": 0.2, "sensitivity": {
+    report = _sens_report({
         "c_1": _sens_row("autodiff", rms_e_late=(-0.5, -0.7, -0.2), rms_u=(0.3, 0.1, 0.4), risk=(0.0, -0.1, 0.1),
                          sd_e_late=(0.1, 0.0, 0.2)),
         "zeta": _sens_row("central difference", rms_e_late=(0.2, 0.1, 0.5), rms_u=(1.5, None, 2.0),
                           risk=(0.01, 0.0, 0.02)),
         "kb_1": _sens_row("autodiff", rms_e_late=(0.05, 0.0, 0.1), rms_u=(-0.2, -0.4, None), risk=(0.3, 0.35, 0.4)),
-    }}
+    })
     out = tmp_path / "sens.png"
     plots.plot_sensitivity(report, out)
     _png(out)

@@ -212,10 +212,30 @@ def test_a_bad_plant_through_the_cli_exits_2_before_simulating(tmp_path, monkeyp
     ("[start]\nc = [2.0, true]\na = 2.0\ngamma = 1.0\nsigma = 0.1\nzeta = 20.0\n", r"\[start\]: gains c = \[2.0, True\]"),
     ("[start]\nc = [[2.0], [3.0]]\na = 2.0\ngamma = 1.0\nsigma = 0.1\nzeta = 20.0\n", r"\[start\] gives 2 candidates"),
     ("[baseline]\nrandom_search = '10'\n", r"\[baseline\].random_search = '10'"),
+    ("[tune]\nc_min = -1.0\n", r"\[tune\].c_min = -1.0: give a floor >= 0"),
+    ("[tune]\nkb_edge = 1.5\n", r"\[tune\].kb_edge = 1.5: give the fraction of the sampled loop's edge"),
+    ("[tune]\nkb_edge = 0\n", r"\[tune\].kb_edge = 0.0: give the fraction"),
+    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\nvariant = 5\n",
+     r"\[scenario.options\].variant = 5: give a name \(paper, .*integral-action"),
+    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\nvariant = { limit = 5.0 }\n",
+     r"\[scenario.options\].variant = \{'limit': 5.0\}: give a name"),
+    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\nvariant = 'integral'\n",
+     r"\[scenario.options\].variant: .*integral"),
+    ("[scenario]\npreset = 'paper-example-1'\n[scenario.options]\nvariant = { name = 'integral-action', limit = -1.0 }\n",
+     r"\[scenario.options\].variant: .*limit"),
 ])
 def test_values_of_the_wrong_type_are_named(tmp_path, body, match):
     with pytest.raises(ConfigError, match=match):
         load_config(_write(tmp_path, body))
+
+
+def test_a_variant_table_and_the_tuner_floors_are_read(tmp_path):
+    cfg = load_config(_write(tmp_path, "[scenario]\npreset = 'paper-example-1'\n[scenario.options]\n"
+                                       "variant = { name = 'integral-action', limit = 5.0 }\n"
+                                       "[tune]\nc_min = 1.6\nkb_edge = 0.5\n"))
+    variant = cfg.scenario.options.variant
+    assert isinstance(variant, cfc_torch.IntegralAction) and variant.limit == 5.0
+    assert (cfg.c_min, cfg.kb_edge) == (1.6, 0.5)
 
 
 def test_zero_turns_patience_and_the_tail_rule_off(tmp_path):

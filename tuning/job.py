@@ -138,6 +138,7 @@ class TuneRequest(ScenarioRequest):
     risk: bool | None = None
     verify_paths: int | None = None
     verify_batch: int | None = None
+    verify_batches_per_call: int | None = None
     level: float | None = None
     confidence: float | None = None
     bridge: bool = False
@@ -151,6 +152,7 @@ class VerifyRequest(ScenarioRequest):
     gains: Path
     paths: int | None = None
     batch: int | None = None
+    batches_per_call: int | None = None
     level: float | None = None
     confidence: float | None = None
     dtype: str | None = None
@@ -386,8 +388,21 @@ _TUNER_FLAGS = {"iterations": "--iterations", "paths": "--paths", "horizon": "--
                 "check_tail_level": "--check-tail-level", "seed": "--seed", "fd_step": "--fd-step",
                 "zeroth_order": "--zeroth-order", "frontier_checks": "--frontier-checks",
                 "claim_power": "--claim-power"}
-_VERIFY_FLAGS = {"paths": "--verify-paths", "batch": "--verify-batch", "level": "--level",
+_VERIFY_FLAGS = {"paths": "--verify-paths", "batch": "--verify-batch",
+                 "batches_per_call": "--verify-batches-per-call", "level": "--level",
                  "confidence": "--confidence", "seed": "--seed"}
+
+#: Batches per simulate call where a command verifies (VerificationSettings.batches_per_call;
+#: execution only): 4 batches of 1,000 paths run in about half the time of four calls (the
+#: step's fixed cost per call is shared; docs/performance.md).
+COMMAND_BATCHES_PER_CALL = 4
+
+
+def _batches_per_call(flag: int | None, cfgv: dict[str, Any]) -> int | None:
+    """The option's value, else the config's (None here: _settings reads it), else the commands' default."""
+    if flag is not None or "batches_per_call" in cfgv:
+        return flag
+    return COMMAND_BATCHES_PER_CALL
 
 
 def _tuner_settings(r: TuneRequest, cfgt: dict[str, Any], seed: int, compile_: bool,
@@ -522,7 +537,8 @@ def _run_settings(r: TuneRequest, cfg: Config | None,
     settings = _tuner_settings(r, cfgt, seed, compile_, tune_horizon)
     _check_minibatch_steps(scenario, settings)
     weights = _settings(CostWeights, cfg.cost if cfg else {}, {}, "[cost]")
-    vflags = {"paths": r.verify_paths, "batch": r.verify_batch, "level": r.level,
+    vflags = {"paths": r.verify_paths, "batch": r.verify_batch,
+              "batches_per_call": _batches_per_call(r.verify_batches_per_call, cfgv), "level": r.level,
               "confidence": r.confidence, "seed": seed, "brownian_bridge": True if r.bridge else None,
               "allow_infeasible": True if r.allow_infeasible else None, "compile": compile_,
               "threads": r.threads}
@@ -645,13 +661,14 @@ def verify_inputs(r: VerifyRequest, note: Callable[[str], None] | None = None) -
     cfgv = dict(cfg.verify) if cfg else {}
     seed, whose = _verify_seed(r, cfgv, file.run_seed())
     cfgv.pop("seed", None)
-    flags = {"paths": r.paths, "batch": r.batch, "level": r.level, "confidence": r.confidence,
-             "dtype": r.dtype, "precision": r.precision, "seed": seed,
+    flags = {"paths": r.paths, "batch": r.batch, "batches_per_call": _batches_per_call(r.batches_per_call, cfgv),
+             "level": r.level, "confidence": r.confidence, "dtype": r.dtype, "precision": r.precision, "seed": seed,
              "brownian_bridge": True if r.bridge else None, "early_stop": True if r.early_stop else None,
              "allow_infeasible": True if r.allow_infeasible else None,
              "compile": True if r.compile is None else r.compile, "threads": r.threads}
     vs = _settings(VerificationSettings, cfgv, flags, "verification settings",
-                   {"paths": "--paths", "batch": "--batch", "level": "--level", "confidence": "--confidence"})
+                   {"paths": "--paths", "batch": "--batch", "batches_per_call": "--batches-per-call",
+                    "level": "--level", "confidence": "--confidence"})
     vs = dataclasses.replace(vs, t_final=scenario.t_final, dt=scenario.dt)
     _check_not_tuned_on(file, vs)
     file_scenario = file.scenario_name

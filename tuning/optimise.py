@@ -530,63 +530,10 @@ def tune(
 
     try:
         loop.opt = _make_optimizer(s, loop.theta, state.optimizer)  # imports torch._dynamo: inside the handler
-        if state.start_check is None:
-            state.start_check = start_check if start_check is not None else loop.check(
-                loop.theta, "checking the start", inner=False)
-            if state.start_check.passed:
-                loop.keep_if_better(state.start_check, 0, Source.start())
-            save()
-        step_model, compiling = loop.step_model()
-        if state.iteration < s.iterations and state.stopped is None:
-            left = s.iterations - state.iteration
-            loop.note(PhaseNote(
-                phase="tune", doing=f"{left} iteration{'s' if left != 1 else ''} of {s.paths} paths x "
-                f"{horizon:g} s (iterations {state.iteration + 1}-{s.iterations}), a check of {s.check_paths} paths "
-                + (("every iteration" if s.check_every == 1 else f"every {s.check_every} iterations and after the last")
-                   if s.check_every else "after the last"),
-                expect_s=loop.expect_loop(eta.expect("gradient", step_model)), compiling=compiling))
-        while state.iteration < s.iterations and state.stopped is None:
-            t_it = time.perf_counter()
-            it = state.iteration
-            loop.note(PhaseNote(phase="tune", doing=f"iteration {it + 1} of {s.iterations}: minibatch gradient",
-                                expect_s=eta.expect("gradient", step_model), compiling=compiling, inner=True))
-            step = loop.gradient_step(it)
-            if not compiling:
-                eta.measured("gradient", step_model, time.perf_counter() - t_it)
-            compiling = False
-            entry, back = None, None
-            if (s.check_every and (it + 1) % s.check_every == 0) or it + 1 == s.iterations:
-                entry = loop.check(loop.theta, f"iteration {it + 1} of {s.iterations}: checking the iterate")
-                kept = loop.keep_if_better(entry, it + 1, Source.of_iteration(it + 1))
-                loop.remember_failed(entry, it + 1)
-                back = loop.adapt_after_check(entry, step, best_now=kept)
-            record = loop.track_progress(replace(step, check=entry, backtracked_to=back,
-                                                 wall_s=time.perf_counter() - t_it))
-            save()
-            if callback is not None:
-                callback(record, state)
-        if state.stopped is None:
-            state.stopped = Stopped(StopReason.COMPLETED, s.iterations)
-        if state.iteration and state.history[-1].check is None:  # stopped early between checks
-            entry = loop.check(loop.theta, f"iteration {state.iteration} (stopped early): checking the last iterate",
-                               inner=False)
-            state.history[-1] = replace(state.history[-1], check=entry, check_after_loop=True)
-            loop.keep_if_better(entry, state.iteration, Source.of_iteration(state.iteration))
-            loop.remember_failed(entry, state.iteration)
-        save()
-        if s.frontier_checks and state.frontier is None:
-            state.frontier = loop.frontier_bracket()
-            if isinstance(state.frontier, FrontierSkipped):
-                loop.note(PhaseNote(phase="frontier", doing=f"no bisection: {state.frontier.reason}", expect_s=0.0))
-            save()
-        if isinstance(state.frontier, FrontierBracket) and state.frontier.done < s.frontier_checks:
-            left = s.frontier_checks - state.frontier.done
-            loop.note(PhaseNote(phase="frontier", doing=f"bisecting from {state.frontier.safe} towards "
-                                f"{state.frontier.unsafe}: {left} check{'s' if left != 1 else ''} of {s.check_paths} "
-                                "paths", expect_s=left * loop.check_seconds()))
-        while isinstance(state.frontier, FrontierBracket) and state.frontier.done < s.frontier_checks:
-            loop.frontier_step()
-            save()
+        _check_start(loop, start_check, save)
+        _iterate(loop, horizon, save, callback)
+        _check_last(loop, save)
+        _bisect_frontier(loop, save)
     except KeyboardInterrupt:
         raise TuningInterrupted(state.iteration, None) from None
 
@@ -596,3 +543,83 @@ def tune(
     return TuneResult(gains=space.to_gains(best.theta.detach()), source=best.source, passed_check=best.entry.passed,
                       start_passed_check=state.start_check.passed, history=state.history, state=state,
                       stopped=state.stopped, frontier=state.frontier_log)
+
+
+def _check_start(loop: _Loop, start_check: CheckEntry | None, save: Callable[[], None]) -> None:
+    """Phase 1: the start's check (given, or run now); a passing start is the first best."""
+    state = loop.state
+    if state.start_check is not None:
+        return
+    state.start_check = start_check if start_check is not None else loop.check(
+        loop.theta, "checking the start", inner=False)
+    if state.start_check.passed:
+        loop.keep_if_better(state.start_check, 0, Source.start())
+    save()
+
+
+def _iterate(loop: _Loop, horizon: float, save: Callable[[], None],
+             callback: Callable[[IterationRecord, TunerState], None] | None) -> None:
+    """Phase 2: minibatch gradient steps, a check every check_every iterations and after the last,
+    each check kept if better and followed by the step-size and risk adaptation."""
+    s, state = loop.settings, loop.state
+    step_model, compiling = loop.step_model()
+    if state.iteration < s.iterations and state.stopped is None:
+        left = s.iterations - state.iteration
+        loop.note(PhaseNote(
+            phase="tune", doing=f"{left} iteration{'s' if left != 1 else ''} of {s.paths} paths x "
+            f"{horizon:g} s (iterations {state.iteration + 1}-{s.iterations}), a check of {s.check_paths} paths "
+            + (("every iteration" if s.check_every == 1 else f"every {s.check_every} iterations and after the last")
+               if s.check_every else "after the last"),
+            expect_s=loop.expect_loop(eta.expect("gradient", step_model)), compiling=compiling))
+    while state.iteration < s.iterations and state.stopped is None:
+        t_it = time.perf_counter()
+        it = state.iteration
+        loop.note(PhaseNote(phase="tune", doing=f"iteration {it + 1} of {s.iterations}: minibatch gradient",
+                            expect_s=eta.expect("gradient", step_model), compiling=compiling, inner=True))
+        step = loop.gradient_step(it)
+        if not compiling:
+            eta.measured("gradient", step_model, time.perf_counter() - t_it)
+        compiling = False
+        entry, back = None, None
+        if (s.check_every and (it + 1) % s.check_every == 0) or it + 1 == s.iterations:
+            entry = loop.check(loop.theta, f"iteration {it + 1} of {s.iterations}: checking the iterate")
+            kept = loop.keep_if_better(entry, it + 1, Source.of_iteration(it + 1))
+            loop.remember_failed(entry, it + 1)
+            back = loop.adapt_after_check(entry, step, best_now=kept)
+        record = loop.track_progress(replace(step, check=entry, backtracked_to=back,
+                                             wall_s=time.perf_counter() - t_it))
+        save()
+        if callback is not None:
+            callback(record, state)
+
+
+def _check_last(loop: _Loop, save: Callable[[], None]) -> None:
+    """Phase 3: the stop reason, and a check of the last iterate when the loop stopped between checks."""
+    state = loop.state
+    if state.stopped is None:
+        state.stopped = Stopped(StopReason.COMPLETED, loop.settings.iterations)
+    if state.iteration and state.history[-1].check is None:  # stopped early between checks
+        entry = loop.check(loop.theta, f"iteration {state.iteration} (stopped early): checking the last iterate",
+                           inner=False)
+        state.history[-1] = replace(state.history[-1], check=entry, check_after_loop=True)
+        loop.keep_if_better(entry, state.iteration, Source.of_iteration(state.iteration))
+        loop.remember_failed(entry, state.iteration)
+    save()
+
+
+def _bisect_frontier(loop: _Loop, save: Callable[[], None]) -> None:
+    """Phase 4: the frontier bracket (or why there is none), then its bisection checks."""
+    s, state = loop.settings, loop.state
+    if s.frontier_checks and state.frontier is None:
+        state.frontier = loop.frontier_bracket()
+        if isinstance(state.frontier, FrontierSkipped):
+            loop.note(PhaseNote(phase="frontier", doing=f"no bisection: {state.frontier.reason}", expect_s=0.0))
+        save()
+    if isinstance(state.frontier, FrontierBracket) and state.frontier.done < s.frontier_checks:
+        left = s.frontier_checks - state.frontier.done
+        loop.note(PhaseNote(phase="frontier", doing=f"bisecting from {state.frontier.safe} towards "
+                            f"{state.frontier.unsafe}: {left} check{'s' if left != 1 else ''} of {s.check_paths} "
+                            "paths", expect_s=left * loop.check_seconds()))
+    while isinstance(state.frontier, FrontierBracket) and state.frontier.done < s.frontier_checks:
+        loop.frontier_step()
+        save()

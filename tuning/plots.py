@@ -18,6 +18,7 @@ import cfc_torch
 from cfc_torch import Design, Gains, Scenario
 
 from .records import IterationRecord
+from .sensitivity import CENTRAL, METRICS, MetricSensitivity, SensitivityReport
 from .trajectories import TRANSIENT_PATHS, RecordedRun, record_designs, transient
 from .verify import as_designs, structure_groups
 
@@ -398,27 +399,36 @@ def plot_comparison_errors(t, errors: Mapping[str, Any], path: str | os.PathLike
     plt.close(fig)
 
 
-def plot_sensitivity(report: Mapping[str, Any], path: str | os.PathLike) -> None:
-    """Bars of d metric / d log p with their 95 % intervals, one panel per metric (a cfc-sensitivity report)."""
+def _bars(cells: Sequence[MetricSensitivity]) -> tuple[list[float], list[list[float]]]:
+    """Bar lengths (NaN where a value is missing) and matplotlib's xerr arms [below, above]: an
+    arm from the estimate to each end of its interval, none where the end is missing or lies on
+    the other side of the estimate."""
+    est, err = [], [[], []]
+    for cell in cells:
+        e = math.nan if cell.estimate is None else cell.estimate
+        lo, hi = (math.nan if v is None else v for v in cell.ci)
+        est.append(e)
+        err[0].append(max(e - lo, 0.0) if math.isfinite(lo) else 0.0)
+        err[1].append(max(hi - e, 0.0) if math.isfinite(hi) else 0.0)
+    return est, err
+
+
+def plot_sensitivity(report: SensitivityReport, path: str | os.PathLike) -> None:
+    """Bars of d metric / d log p with their intervals, one panel per metric (a cfc-sensitivity report).
+
+    The metrics are those of `tuning.sensitivity.METRICS` that every row has (a report read back
+    from an older file may hold fewer); rows estimated by central differences are marked "*".
+    """
     plt = _pyplot()
-    rows = report["sensitivity"]
+    rows = report.sensitivity
     labels = list(rows)
-    # those of tuning.sensitivity.METRICS that the report has (a report of fewer metrics plots those)
-    metrics = [k for k in ("rms_e_late", "mean_e_late", "sd_e_late", "rms_u", "risk")
-               if all(k in r for r in rows.values())]
+    metrics = [m for m in METRICS if all(m in r.metrics for r in rows.values())]
+    central = [rows[k].estimate_from == CENTRAL for k in labels]
     fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 0.32 * len(labels) + 1.6), sharey=True,
                              squeeze=False)
     for ax, name in zip(axes[0], metrics, strict=True):
-        est, err = [], [[], []]
-        for k in labels:
-            e = rows[k][name]
-            e = math.nan if e is None else e
-            lo, hi = (math.nan if v is None else v for v in rows[k][f"{name}_ci"])
-            est.append(e)
-            err[0].append(max(e - lo, 0.0) if math.isfinite(lo) else 0.0)
-            err[1].append(max(hi - e, 0.0) if math.isfinite(hi) else 0.0)
-        colour = ["C1" if rows[k]["estimate_from"] == "central difference" else "C0" for k in labels]
-        ax.barh(range(len(labels)), est, xerr=err, color=colour, capsize=2)
+        est, err = _bars([rows[k].metrics[name] for k in labels])
+        ax.barh(range(len(labels)), est, xerr=err, color=["C1" if c else "C0" for c in central], capsize=2)
         ax.axvline(0.0, color="k", lw=0.6)
         ax.set_title(f"d {name} / d log p", fontsize=9)
         # A linear axis, each bar labelled with its value: the many near-zero rows (a_i, γ_i, σ_i)
@@ -426,10 +436,9 @@ def plot_sensitivity(report: Mapping[str, Any], path: str | os.PathLike) -> None
         for y, e in enumerate(est):
             ax.annotate(f"{e:.2g}", (0.0, y), xytext=(3 if not e < 0 else -3, 0), textcoords="offset points",
                         ha="left" if not e < 0 else "right", va="center", fontsize=7)
-    axes[0, 0].set_yticks(range(len(labels)), [k + (" *" if rows[k]["estimate_from"] == "central difference" else "")
-                                              for k in labels])
+    axes[0, 0].set_yticks(range(len(labels)), [k + (" *" if c else "") for k, c in zip(labels, central, strict=True)])
     axes[0, 0].invert_yaxis()
-    fig.suptitle(f"{report.get('scenario', '')}: {report.get('paths')} paths of {report.get('t_final'):g} s "
-                 "(* central difference; others autodiff; bars: 95 % intervals)", fontsize=9)
+    fig.suptitle(f"{report.scenario}: {report.paths} paths of {report.t_final:g} s "
+                 f"(* central difference; others autodiff; bars: {report.confidence:.0%} intervals)", fontsize=9)
     _save(fig, path)
     plt.close(fig)

@@ -164,8 +164,10 @@ class TuneJob:
             "scenario": scenario_content(self.scenario),
             "settings": self.settings.to_dict(),
             "weights": self.weights.to_dict(),
-            # threads change how fast, not what (the step has no reduction over paths)
-            "verification": {k: v for k, v in dataclasses.asdict(self.verification).items() if k != "threads"},
+            # threads and batches per call change how fast, not what (the step has no reduction
+            # over paths, and each batch's record is cut from its call's result)
+            "verification": {k: v for k, v in dataclasses.asdict(self.verification).items()
+                             if k not in ("threads", "batches_per_call")},
             "tune": list(self.space.tune),
             "c_min": self.space.c_min,
             "box": {k: list(v) for k, v in self.space.box.items()},

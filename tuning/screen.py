@@ -72,6 +72,17 @@ def _noise_columns(paths: int, r: int, seed: int, steps: int, idx: torch.Tensor,
     return out
 
 
+def path_block(res: cfc_torch.Result, start: int, length: int) -> cfc_torch.Result:
+    """The result of the paths start .. start + length − 1 alone (per-path fields narrowed, the
+    population axis kept): what a run of those paths on their own noise gives, path by path."""
+    if start == 0 and length == res.violated.shape[-1]:
+        return res
+    dim = 1 if res.population is not None else 0
+    kw = {name: getattr(res, name).narrow(dim, start, length) for name in _PATH_FIELDS
+          if getattr(res, name) is not None}
+    return dataclasses.replace(res, **kw)
+
+
 def _merge(r32: cfc_torch.Result, r64: cfc_torch.Result, idx: torch.Tensor) -> cfc_torch.Result:
     """r32's per-path fields in float64, with r64's (its first len(idx) paths) at the paths idx."""
     dim = 1 if r32.population is not None else 0

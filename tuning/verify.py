@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import itertools
 import math
 import os
 import time
@@ -36,7 +37,7 @@ from cfc_torch import Design, Gains, InfeasibleScenarioError, Scenario, Scenario
 from . import distributed
 from .ledger import Ledger, LedgerError, current_folder, key_id, path_in, verification_key
 from .records import VerificationMetrics, _as_read, _layout
-from .screen import SCREEN_MARGIN, simulate_screened
+from .screen import SCREEN_MARGIN, path_block, simulate_screened
 from .seeds import seed_for
 from .threads import available_cores, intra_op_threads, probe_threads
 
@@ -68,7 +69,12 @@ class VerificationSettings:
     Attributes:
         paths: paths per candidate (default 3,000; cfc_torch.paths_needed(level) is the least
             that can pass with zero violations).
-        batch: paths per simulate call.
+        batch: paths per noise seed: batch j runs on the seed seed_for(seed, role, j).
+        batches_per_call: how many consecutive full batches one simulate call runs, side by side
+            on their own seeds (cfc_torch.noise: a tuple of seeds): execution only. Each batch's
+            record is cut from the call's result, so counts, metrics, ledgers and reports equal
+            those of one call per batch; larger calls run faster per path (the step's fixed cost
+            per call is shared). Default 1.
         level: the largest acceptable violation probability (upper bound must be <= level).
         confidence: of the one-sided Clopper-Pearson bound.
         looks: number of candidates tested in sequence for one claim (Bonferroni); 1 normally.
@@ -100,6 +106,7 @@ class VerificationSettings:
 
     paths: int = 3000
     batch: int = 1000
+    batches_per_call: int = 1
     level: float = 1e-3
     confidence: float = 0.95
     looks: int = 1
@@ -130,7 +137,7 @@ class VerificationSettings:
                              f"(default {SCREEN_MARGIN}, measured by benchmarks/screening_margin.py)")
         if self.cvar_beta is not None and not (0.0 < self.cvar_beta < 1.0):
             raise ValueError(f"VerificationSettings.cvar_beta = {self.cvar_beta!r}; give a level in (0, 1) or None")
-        for name in ("paths", "batch", "looks"):
+        for name in ("paths", "batch", "looks", "batches_per_call"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"VerificationSettings.{name} = {v!r}; give an int >= 1")
@@ -153,7 +160,21 @@ class VerificationSettings:
         return 1.0 - (1.0 - self.confidence) / self.looks
 
     def seeds(self) -> list[int]:
+        """The noise seed of each batch, in order."""
         return [seed_for(self.seed, self.role, j) for j in range(math.ceil(self.paths / self.batch))]
+
+    def batch_paths(self, j: int) -> int:
+        """Paths of batch j (the last may be short)."""
+        return min(self.batch, self.paths - j * self.batch)
+
+    def call(self, j: int) -> range:
+        """The batches one simulate call starting at batch j runs: up to batches_per_call full
+        batches (a short last batch runs alone)."""
+        n = math.ceil(self.paths / self.batch)
+        stop = min(n, j + self.batches_per_call)
+        while stop > j + 1 and self.batch_paths(stop - 1) < self.batch:
+            stop -= 1
+        return range(j, stop)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -470,12 +491,16 @@ def structure_groups(designs: list[Design], active: list[int]) -> list[list[int]
     return [members for _, members in groups]
 
 
-def _simulate_batch(scenario: Scenario, designs: list[Design], active: list[int], *, batch: int, seed: int,
-                    paths: int, t_final: float, dt: float, dtype: torch.dtype, s: VerificationSettings, keep: int,
-                    tag: str) -> dict[str, Any]:
-    """One batch of the active candidates, one population per controller structure, every one on
-    the batch's noise: the record every rank folds."""
-    parts, engine, rerun = {}, "", 0
+def _simulate_call(scenario: Scenario, designs: list[Design], active: list[int], *, batches: range,
+                   seeds: list[int], t_final: float, dt: float, dtype: torch.dtype, s: VerificationSettings,
+                   keep: int, tag: str) -> list[dict[str, Any]]:
+    """The batches of one call (`VerificationSettings.call`) for the active candidates, one
+    population per controller structure, every one on the batches' noise, side by side: the
+    record of each batch, cut from the call's result, that every rank folds."""
+    width = [s.batch_paths(j) for j in batches]
+    seed = seeds[batches[0]] if len(batches) == 1 else tuple(seeds[j] for j in batches)
+    parts: list[dict[str, Any]] = [{} for _ in batches]
+    engine, rerun = "", 0
     for group in structure_groups(designs, active):
         gains = [designs[i].gains for i in group]
         pop = Gains.stack(gains, kb_default=scenario.kb) if len(group) > 1 else gains[0]
@@ -484,18 +509,21 @@ def _simulate_batch(scenario: Scenario, designs: list[Design], active: list[int]
             # The infeasibility (if overridden) is reported once, in the report's warnings.
             warnings.simplefilter("ignore", ScenarioWarning)
             if s.screened:
-                res, n64 = simulate_screened(sc, pop, paths=paths, seed=seed, t_final=t_final, dt=dt,
+                res, n64 = simulate_screened(sc, pop, paths=sum(width), seed=seed, t_final=t_final, dt=dt,
                                              margin=s.screen_margin, brownian_bridge=s.brownian_bridge,
                                              compile=s.compile)
                 rerun += n64
             else:
-                res = cfc_torch.simulate(sc, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed, dtype=dtype,
+                res = cfc_torch.simulate(sc, pop, t_final=t_final, dt=dt, n_paths=sum(width), seed=seed, dtype=dtype,
                                          record_every=None, brownian_bridge=s.brownian_bridge, compile=s.compile)
-        parts.update({str(i): asdict(_Part.of(res, slot if len(group) > 1 else None, keep))
-                      for slot, i in enumerate(group)})
+        for b, start in enumerate(itertools.accumulate([0, *width[:-1]])):
+            block = path_block(res, start, width[b])
+            parts[b].update({str(i): asdict(_Part.of(block, slot if len(group) > 1 else None, keep))
+                             for slot, i in enumerate(group)})
         engine = str(res.engine)
-    return {"batch": batch, "seed": seed, "paths": paths, "active": list(active), "engine": engine, "key": tag,
-            "parts": parts, "rerun_f64": rerun}
+    # the call's float64 re-runs are counted on its first batch
+    return [{"batch": j, "seed": seeds[j], "paths": width[b], "active": list(active), "engine": engine, "key": tag,
+             "parts": parts[b], "rerun_f64": rerun if b == 0 else 0} for b, j in enumerate(batches)]
 
 
 def as_designs(scenario: Scenario, candidates: list[Gains | Design]) -> list[Design]:
@@ -536,33 +564,49 @@ class _Tally:
                     self.stopped[i] = self.acc[i].paths < s.paths
 
 
-def _rounds(tally: _Tally, n_batches: int, simulate: Callable[[int, list[int]], dict[str, Any]], *, tag: str,
-            book: Ledger | None, group: Any, progress: Callable[[], None] | None) -> None:
+def _rounds(tally: _Tally, s: VerificationSettings, simulate: Callable[[range, list[int]], list[dict[str, Any]]], *,
+            tag: str, book: Ledger | None, group: Any, progress: Callable[[], None] | None) -> None:
     """Simulate and fold the batches the tally lacks, shared over the group's K ranks.
 
-    A round: rank r simulates batch j + r with the active candidates as they stand, and every
-    rank folds the round's batches in order, as one process folds them. A batch that one
-    process would have run with fewer candidates (early stopping dropped some after an earlier
-    batch of the round) is not folded but simulated again in the next round, since a
-    population's results may differ in the last bits from those of a smaller one.
+    A round: rank r runs the r-th of the next K calls (`VerificationSettings.call`) with the
+    active candidates as they stand, and every rank folds the round's batches in order, as one
+    process folds them. A batch that one process would have run with fewer candidates (early
+    stopping dropped some after an earlier batch of the round), and every batch after it, is
+    not folded but simulated again in the next round, since a population's results may differ
+    in the last bits from those of a smaller one.
     """
     me, ranks = distributed.rank(group), distributed.world_size(group)
-    j = len(tally.seeds)  # the next batch to fold
-    while j < n_batches and tally.active:
-        mine = simulate(j + me, list(tally.active)) if j + me < n_batches else None
-        for r, rec in enumerate(distributed.gather(mine, group)):
-            if rec is not None and rec["key"] != tag:
-                raise distributed.RankFailure(
-                    f"rank {r} of {ranks} verified other candidates or settings than rank {me}: the ranks' inputs "
-                    "diverged (run every rank with the same command, software and kind of hardware)")
-            if rec is None or rec["active"] != tally.active:
+    n_batches = len(s.seeds())
+    while len(tally.seeds) < n_batches and tally.active:
+        calls = [s.call(len(tally.seeds))]
+        while len(calls) < ranks and calls[-1].stop < n_batches:
+            calls.append(s.call(calls[-1].stop))
+        mine = simulate(calls[me], list(tally.active)) if me < len(calls) else None
+        for r, recs in enumerate(distributed.gather(mine, group)):
+            if not _fold_call(tally, recs, tag=tag, rank=(r, me, ranks), book=book, progress=progress):
                 break
-            if book is not None:
-                book.append(rec)  # before the progress callback, where a Ctrl-C may land
-            tally.fold(rec)
-            j += 1
-            if progress is not None:
-                progress()
+
+
+def _fold_call(tally: _Tally, recs: list[dict[str, Any]] | None, *, tag: str, rank: tuple[int, int, int],
+               book: Ledger | None, progress: Callable[[], None] | None) -> bool:
+    """Fold one call's records in order; False where the round stops folding (a record run with
+    other candidates than the tally's active ones, or no records)."""
+    if recs is None:
+        return False
+    for rec in recs:
+        if rec["key"] != tag:
+            r, me, ranks = rank
+            raise distributed.RankFailure(
+                f"rank {r} of {ranks} verified other candidates or settings than rank {me}: the ranks' inputs "
+                "diverged (run every rank with the same command, software and kind of hardware)")
+        if rec["active"] != tally.active or rec["batch"] != len(tally.seeds):
+            return False
+        if book is not None:
+            book.append(rec)  # before the progress callback, where a Ctrl-C may land
+        tally.fold(rec)
+        if progress is not None:
+            progress()
+    return True
 
 
 def _open_ledger(ledger: str | os.PathLike | None, key: dict[str, Any], role: str,
@@ -606,11 +650,14 @@ def _choose_threads(scenario: Scenario, designs: list[Design], s: VerificationSe
     sc = designs[first[0]].scenario(scenario)
     dtype = torch.float32 if s.screened or s.dtype == "float32" else torch.float64
     horizon = min(float(t_final), 300 * float(dt))
+    call = s.call(0)  # the size of the calls the phase makes
+    paths = sum(s.batch_paths(j) for j in call)
+    seed = seeds[0] if len(call) == 1 else tuple(seeds[j] for j in call)
 
     def run() -> None:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", ScenarioWarning)
-            cfc_torch.simulate(sc, pop, t_final=horizon, dt=dt, n_paths=min(s.batch, s.paths), seed=seeds[0],
+            cfc_torch.simulate(sc, pop, t_final=horizon, dt=dt, n_paths=paths, seed=seed,
                                dtype=dtype, record_every=None, compile=s.compile)
 
     best, times = probe_threads(run, (1, cores))
@@ -671,14 +718,13 @@ def verify_population(
     if progress is not None:
         progress(tally.done, s.paths)  # 0, or where the ledger stopped
 
-    def simulate(b: int, active: list[int]) -> dict[str, Any]:
-        return _simulate_batch(scenario, designs, active, batch=b, seed=seeds[b],
-                               paths=min(s.batch, s.paths - b * s.batch), t_final=t_final, dt=dt, dtype=dtype, s=s,
-                               keep=keep, tag=tag)
+    def simulate(batches: range, active: list[int]) -> list[dict[str, Any]]:
+        return _simulate_call(scenario, designs, active, batches=batches, seeds=seeds, t_final=t_final, dt=dt,
+                              dtype=dtype, s=s, keep=keep, tag=tag)
 
     threads, probe = _choose_threads(scenario, designs, s, seeds, len(seeds) - len(tally.seeds), t_final, dt, group)
     with intra_op_threads(threads):
-        _rounds(tally, len(seeds), simulate, tag=tag, book=book, group=group,
+        _rounds(tally, s, simulate, tag=tag, book=book, group=group,
                 progress=None if progress is None else lambda: progress(tally.done, s.paths))
     acc, stopped, seeds_used, engine = tally.acc, tally.stopped, tally.seeds, tally.engine
     if s.role == "verify":  # the first hit of an earliest violating path that reached several bounds

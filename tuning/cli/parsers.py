@@ -119,7 +119,10 @@ def tune_parser() -> argparse.ArgumentParser:
                         "the margin-penalty cost")
     v = p.add_argument_group("verification")
     v.add_argument("--verify-paths", type=int, help="held-out paths (default 3000)")
-    v.add_argument("--verify-batch", type=int, help="paths per simulate call (default 1000)")
+    v.add_argument("--verify-batch", type=int, help="paths per noise seed of the checks and the held-out "
+                   "verification (default 1000)")
+    v.add_argument("--verify-batches-per-call", type=int, help="batches run side by side in one simulate call "
+                   "(default 4; execution only: the results are those of one call per batch)")
     v.add_argument("--level", type=float, help="required bound on the violation probability (default 1e-3)")
     v.add_argument("--confidence", type=float, help="of the Clopper-Pearson bound (default 0.95)")
     v.add_argument("--bridge", action="store_true", help="also estimate between-step crossings (Brownian bridge)")
@@ -142,7 +145,9 @@ def verify_parser() -> argparse.ArgumentParser:
                    "+ 1, noise the tuner never used; for other files 0). The tuner's own held-out noise is its run "
                    "seed: give it to repeat the tuner's verification")
     p.add_argument("--paths", type=int, help="paths (default 3000)")
-    p.add_argument("--batch", type=int, help="paths per simulate call (default 1000)")
+    p.add_argument("--batch", type=int, help="paths per noise seed: batch j runs on its own seed (default 1000)")
+    p.add_argument("--batches-per-call", type=int, help="batches run side by side in one simulate call (default 4; "
+                   "execution only: the results are those of one call per batch)")
     p.add_argument("--level", type=float, help="required bound (default 1e-3)")
     p.add_argument("--confidence", type=float, help="confidence of the bound (default 0.95)")
     p.add_argument("--dtype", choices=("float64", "float32"), help="precision of the counted paths (default "

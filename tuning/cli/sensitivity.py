@@ -106,7 +106,7 @@ def _write(report: SensitivityReport, json_path: Path | None, plot_path: Path | 
         from ..plots import plot_sensitivity
 
         plot_path.parent.mkdir(parents=True, exist_ok=True)
-        plot_sensitivity(report.to_dict(), plot_path)
+        plot_sensitivity(report, plot_path)
         print(f"wrote {plot_path}")
 
 
