@@ -124,8 +124,8 @@ _BAD_TUNE_FLAGS = [
     *[([flag, value], f"{flag} {value}") for flag in ("--lr", "--adam-eps", "--tune-horizon", "--grad-clip", "--fd-step",
                                                       "--level", "--confidence") for value in ("0.0", "-1.0", "nan")],
     *[([flag, "-1"], f"{flag} -1") for flag in ("--paths", "--check-paths", "--check-every", "--verify-paths",
-                                                 "--verify-batch", "--grad-checkpoint", "--patience",
-                                                 "--random-search", "--threads")],
+                                                 "--verify-batch", "--verify-batches-per-call", "--grad-checkpoint",
+                                                 "--patience", "--random-search", "--threads")],
     (["--threads", "0"], "--threads 0: give an integer >= 1"),
     (["--check-tail-level", "nan"], "--check-tail-level nan"),
     (["--c-min", "nan"], "--c-min nan"),
@@ -226,6 +226,7 @@ def test_an_unreadable_checkpoint_exits_2(tmp_path, capsys, no_simulation):
     (["--seed", "-3"], "--seed: seed = -3"),
     (["--threads", "0"], "--threads 0"),
     (["--horizon", "nan"], "--horizon nan"),
+    (["--batches-per-call", "0"], "--batches-per-call 0: VerificationSettings.batches_per_call = 0; give an int >= 1"),
 ])
 def test_verify_bad_flags_exit_2(tmp_path, capsys, no_simulation, safe_gains, extra, message):
     assert cli.verify_main([str(safe_gains), "--preset", "paper-example-1", "--no-progress", *extra]) == 2
