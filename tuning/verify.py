@@ -98,10 +98,10 @@ class VerificationSettings:
             path in float64.
         screen_margin: the margin δ of the screen (tuning.screen.SCREEN_MARGIN, measured).
         threads: torch intra-op threads for the batches; None (default): when two or more batches
-            are to run on a machine with several cores (and one process), a short probe of the
-            first batch's work times 1 thread and all cores and keeps the faster (tuning.threads);
-            the report says which. Results do not depend on it (the step has no reduction over
-            paths).
+            are to run in one process, one core is left to the seeded noise's background draw:
+            on two cores 1 thread, on more a short probe of the first call's work times 1 thread
+            and all cores but one and keeps the faster (tuning.threads); the report says which.
+            Results do not depend on it (the step has no reduction over paths).
     """
 
     paths: int = 3000
@@ -635,15 +635,21 @@ PROBE_MIN_PATH_STEPS = 5e7
 def _choose_threads(scenario: Scenario, designs: list[Design], s: VerificationSettings, seeds: list[int], left: int,
                     t_final: float, dt: float, group: Any) -> tuple[int, dict[str, float] | None]:
     """(intra-op threads for the batches, the probe's seconds per count or None): settings.threads
-    if given; else, with two or more batches left, several cores, one process and at least
-    PROBE_MIN_PATH_STEPS of work, the faster of 1 and all cores on 300 steps of the first
-    batch's first population (tuning.threads); else the process's own setting."""
+    if given; else, with two or more batches left, one process and at least PROBE_MIN_PATH_STEPS
+    of work, one thread per core but one, the core left to the seeded noise's background draw:
+    on two cores 1 thread (measured: 62.5 s against 69.9 s with two threads and 75.3 s with the
+    faster of 1 and 2 on a 300-step probe, which sees no background draw; docs/performance.md),
+    on more the faster of 1 and cores − 1 on 300 steps of the first call's first population
+    (tuning.threads); else the process's own setting."""
     if s.threads is not None:
         return s.threads, None
     cores = available_cores()
     work = s.paths * float(t_final) / float(dt)  # path-steps: a probe pays only where the phase takes a while
     if left < 2 or cores < 2 or work < PROBE_MIN_PATH_STEPS or distributed.world_size(group) > 1:
         return torch.get_num_threads(), None
+    most = cores - 1  # one core draws the next block of noise while the others compute
+    if most < 2:
+        return 1, None
     first = structure_groups(designs, list(range(len(designs))))[0]
     gains = [designs[i].gains for i in first]
     pop = Gains.stack(gains, kb_default=scenario.kb) if len(first) > 1 else gains[0]
@@ -660,7 +666,7 @@ def _choose_threads(scenario: Scenario, designs: list[Design], s: VerificationSe
             cfc_torch.simulate(sc, pop, t_final=horizon, dt=dt, n_paths=paths, seed=seed,
                                dtype=dtype, record_every=None, compile=s.compile)
 
-    best, times = probe_threads(run, (1, cores))
+    best, times = probe_threads(run, (1, most))
     return best, {str(k): v for k, v in times.items()}
 
 

@@ -44,8 +44,9 @@ def scenario_args(p: argparse.ArgumentParser, seed_help: str = "run seed; the no
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run on a scenario whose bounds reach <= 0 (results are never verified there)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads for the whole run (default: "
-                   "1 for tuning, where small batches run fastest on one thread; for held-out verification, the "
-                   "faster of 1 and all cores on a short probe, said in the report)")
+                   "1 for tuning, where small batches run fastest on one thread; for held-out verification, one "
+                   "core is left to the noise draw: 1 thread on two cores, on more the faster of 1 and all cores "
+                   "but one on a short probe, said in the report)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                    help="use simulate's fused torch.compile path (default; it falls back to eager where it cannot "
                    "compile; --no-compile for tiny runs, where compiling costs more than it saves)")
