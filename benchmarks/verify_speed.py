@@ -17,7 +17,7 @@ Configurations (cfc-verify flags):
   screened, 1 thread, 1 batch per call      --threads 1 --batches-per-call 1
   screened, 1 thread, 4 batches per call    --threads 1 --batches-per-call 4
   screened, 2 threads, 4 batches per call   --threads 2 --batches-per-call 4
-  screened, probed threads, 4 per call      (cfc-verify's defaults: the probe picks 1 or 2 threads)
+  screened, default threads, 4 per call     (cfc-verify's defaults: 1 thread on two cores, else the probe's choice)
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ CONFIGS = {
     "screened, 1 thread, 1 batch per call": ["--threads", "1", "--batches-per-call", "1"],
     "screened, 1 thread, 4 batches per call": ["--threads", "1", "--batches-per-call", "4"],
     "screened, 2 threads, 4 batches per call": ["--threads", "2", "--batches-per-call", "4"],
-    "screened, probed threads, 4 per call": [],
+    "screened, default threads, 4 per call": [],
 }
 BATCH = 1000
 

@@ -7,7 +7,7 @@ in either dtype (up to the cast), however the simulation chunks its loop.
 A tuple of seeds (s_0, ..., s_{B-1}) splits the paths into B equal blocks of columns, block b
 drawn from its own generator seeded s_b: the ε of one simulation of B·m paths is then the ε of
 B simulations of m paths with those seeds, side by side. Verification uses this to run several
-of its noise batches in one call (tuning.verify, `VerificationSettings.noise_block`).
+of its noise batches in one call (tuning.verify, `VerificationSettings.batches_per_call`).
 
 `rng="device"` draws the same way with a generator on the simulation's device instead. On a
 GPU that is the only way to feed large path counts: the CPU draws ~50 million float64

@@ -393,8 +393,9 @@ _VERIFY_FLAGS = {"paths": "--verify-paths", "batch": "--verify-batch",
                  "confidence": "--confidence", "seed": "--seed"}
 
 #: Batches per simulate call where a command verifies (VerificationSettings.batches_per_call;
-#: execution only): 4 batches of 1,000 paths run in about half the time of four calls (the
-#: step's fixed cost per call is shared; docs/performance.md).
+#: execution only): measured on 12,000 held-out paths of example 1, screened, one thread,
+#: 62.5 s against 73.8 s with one call per batch (the step's fixed cost per step is shared over
+#: more paths; docs/performance.md).
 COMMAND_BATCHES_PER_CALL = 4
 
 

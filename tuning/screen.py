@@ -86,13 +86,13 @@ def path_block(res: cfc_torch.Result, start: int, length: int) -> cfc_torch.Resu
 def _merge(r32: cfc_torch.Result, r64: cfc_torch.Result, idx: torch.Tensor) -> cfc_torch.Result:
     """r32's per-path fields in float64, with r64's (its first len(idx) paths) at the paths idx."""
     dim = 1 if r32.population is not None else 0
-    n = idx.numel()
+    r64 = path_block(r64, 0, idx.numel())
     kw = {}
     for name in _PATH_FIELDS:
         a = getattr(r32, name)
         if a is None:
             continue
-        b = getattr(r64, name).narrow(dim, 0, n)
+        b = getattr(r64, name)
         a = a.to(torch.float64) if a.is_floating_point() else a.clone()
         kw[name] = a.index_copy(dim, idx, b.to(a.dtype))
     return dataclasses.replace(r32, **kw)

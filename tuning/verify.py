@@ -74,7 +74,7 @@ class VerificationSettings:
             on their own seeds (cfc_torch.noise: a tuple of seeds): execution only. Each batch's
             record is cut from the call's result, so counts, metrics, ledgers and reports equal
             those of one call per batch; larger calls run faster per path (the step's fixed cost
-            per call is shared). Default 1.
+            per step is shared over more paths). Default 1.
         level: the largest acceptable violation probability (upper bound must be <= level).
         confidence: of the one-sided Clopper-Pearson bound.
         looks: number of candidates tested in sequence for one claim (Bonferroni); 1 normally.
@@ -172,7 +172,7 @@ class VerificationSettings:
         batches (a short last batch runs alone)."""
         n = math.ceil(self.paths / self.batch)
         stop = min(n, j + self.batches_per_call)
-        while stop > j + 1 and self.batch_paths(stop - 1) < self.batch:
+        if stop > j + 1 and self.batch_paths(stop - 1) < self.batch:  # only the last batch can be short
             stop -= 1
         return range(j, stop)
 
