@@ -6,10 +6,14 @@ from __future__ import annotations
 
 import pytest
 import torch
+import torch._inductor.config
 
 import cfc_torch as ct
 
 torch.set_num_threads(1)
+# Inductor compiles in this process rather than in a pool of compile workers: with two pytest
+# workers on two cores a pool only competes for them (a cold compile of the step: 29 s against 38 s).
+torch._inductor.config.compile_threads = 1
 
 
 @pytest.fixture(scope="session")
@@ -22,6 +26,25 @@ def ex1() -> ct.Scenario:
 def ex2() -> ct.Scenario:
     """Paper example 2 as printed (infeasible kc_3, allow_infeasible=True)."""
     return ct.presets.paper_example_2()
+
+
+@pytest.fixture(scope="session")
+def process_state():
+    """What simulate must leave as it found it: compiler stance, warning filters, threads, dynamo's
+    recompile limit, the default dtype and the umask. Returns a function that reads them."""
+    import os
+    import warnings
+
+    import torch._dynamo
+    import torch._dynamo.eval_frame
+
+    def read():
+        mask = os.umask(0o022)
+        os.umask(mask)
+        return (repr(torch._dynamo.eval_frame._stance), list(warnings.filters), torch.get_num_threads(),
+                torch._dynamo.config.recompile_limit, torch.get_default_dtype(), mask)
+
+    return read
 
 
 @pytest.fixture

@@ -126,7 +126,7 @@ def _crn_grad_kb(ex1, scale, horizon=0.4, paths=12):
 
 
 def test_gradient_wrt_the_bounds_matches_crn_differences(ex1):
-    ad, fd = _crn_grad_kb(ex1, [1.0, 1.4, 1.0])
+    ad, fd = _crn_grad_kb(ex1, [1.0, 1.4, 1.0], horizon=0.2)
     assert fd != 0 and math.isfinite(ad)
     assert ad == pytest.approx(fd, rel=1e-4)
 

@@ -3,14 +3,13 @@
 Three shapes, each compiled once (compiling costs 15-60 s, more on a busy machine): a population
 of P = 3 in float32 (forward); a user plant with n = 2 states and r = 2 Wiener channels under
 the implicit Levant filter, P = 2 (forward and the fused adjoint's gradient); the same kind of
-plant with r = 1 under the first-order filter (forward and gradient; slow suite). Each also checks that simulate leaves the
-process as it found it (compiler stance, warning filters, threads, dynamo limits, umask).
+plant with r = 1 under the first-order filter (forward and gradient). Each also checks that simulate leaves the
+process as it found it (compiler stance, warning filters, threads, dynamo limits, umask). All
+three are slow tests (each a graph of its own); the fast suite compiles one graph, in
+tests/test_fast_path.py, which checks the process state too.
 """
 
 from __future__ import annotations
-
-import os
-import warnings
 
 import pytest
 import torch
@@ -19,16 +18,6 @@ import cfc_torch as C
 
 SUMMARIES = ("int_e2", "int_e2_late", "int_u2", "int_v2", "barrier_x", "barrier_xi", "max_abs_e", "max_abs_u",
              "peak_x", "peak_xi", "min_margin_x", "min_margin_xi")
-
-
-def _process_state():
-    import torch._dynamo
-    import torch._dynamo.eval_frame
-
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return (repr(torch._dynamo.eval_frame._stance), list(warnings.filters), torch.get_num_threads(),
-            torch._dynamo.config.recompile_limit, torch.get_default_dtype(), mask)
 
 
 def _plant_n2(r: int) -> C.Plant:
@@ -75,13 +64,14 @@ def _compare(fast, plain, rtol, atol):
     assert torch.equal(fast.violated, plain.violated) and torch.equal(fast.failed, plain.failed)
 
 
-def test_a_float32_population_of_three():
+@pytest.mark.slow  # a graph of its own: a cold compile costs the fast suite about a minute
+def test_a_float32_population_of_three(process_state):
     sc = C.presets.paper_example_1()
     pg = sc.paper_gains
     gains = C.Gains(c=[[5.7] * 3, [2.0] * 3, [1.6] * 3], a=pg.a, gamma=pg.gamma, sigma=pg.sigma,
                     zeta=[20.0, 9.0, 12.0])
     kw = {"t_final": 0.12, "n_paths": 5, "seed": 13, "record_every": None, "dtype": torch.float32}
-    before = _process_state()
+    before = process_state()
     with torch.no_grad():
         plain = C.simulate(sc, gains, **kw)
         fast = C.simulate(sc, gains, compile=True, **kw)
@@ -89,7 +79,7 @@ def test_a_float32_population_of_three():
     assert fast.int_e2.shape == (3, 5) and fast.int_e2.dtype == torch.float32
     assert not torch.equal(fast.int_e2[0], fast.int_e2[1]), "the candidates should differ"
     _compare(fast, plain, rtol=2e-4, atol=1e-6)  # float32: the fused kernels round differently
-    assert _process_state() == before
+    assert process_state() == before
 
 
 @pytest.mark.parametrize("r,command_filter,values", [
@@ -99,10 +89,10 @@ def test_a_float32_population_of_three():
                                                    "sigma": [0.1, 0.2], "zeta": 20.0}, marks=pytest.mark.slow),
 ], ids=["n2-r2-implicit-P2", "n2-r1-first-order"])
 @pytest.mark.slow
-def test_values_and_gradients_on_a_two_state_plant(r, command_filter, values):
+def test_values_and_gradients_on_a_two_state_plant(r, command_filter, values, process_state):
     sc = _scenario_n2(r, command_filter)
     kw = {"t_final": 0.15, "n_paths": 4, "seed": 21, "record_every": None}
-    before = _process_state()
+    before = process_state()
     with torch.no_grad():
         plain = C.simulate(sc, C.Gains(**values), **kw)
         fast = C.simulate(sc, C.Gains(**values), compile=True, **kw)
@@ -122,4 +112,4 @@ def test_values_and_gradients_on_a_two_state_plant(r, command_filter, values):
             continue
         assert bool(torch.isfinite(g).all()) and float(g.abs().sum()) > 0, k
         torch.testing.assert_close(grads[1][k], g, rtol=1e-8, atol=1e-12, msg=k)
-    assert _process_state() == before
+    assert process_state() == before

@@ -42,8 +42,15 @@ SUMMARIES = ("int_e2", "int_e2_late", "int_u2", "int_v2", "barrier_x", "barrier_
              "max_abs_v", "peak_x", "peak_xi", "min_margin_x", "min_margin_xi", "t_failed", "t_violated")
 
 
-def test_forward_values_agree(scenario):
+# The two tests that compile the forward at PATHS paths run in one pytest-xdist worker
+# (scripts/test.sh: --dist loadgroup), which compiles that graph once for both.
+COMPILED_FORWARD = pytest.mark.xdist_group("compiled-forward-f64")
+
+
+@COMPILED_FORWARD
+def test_forward_values_agree(scenario, process_state):
     kw = dict(t_final=STEPS * 1e-3, n_paths=PATHS, seed=3, record_every=None)
+    before = process_state()
     with torch.no_grad():
         plain = C.simulate(scenario, scenario.paper_gains, **kw)
         fast = C.simulate(scenario, scenario.paper_gains, compile=True, **kw)
@@ -52,6 +59,7 @@ def test_forward_values_agree(scenario):
     for name in SUMMARIES:
         torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-10, atol=1e-10, msg=name)
     assert torch.equal(fast.violated, plain.violated) and torch.equal(fast.failed, plain.failed)
+    assert process_state() == before  # compiling left the process as it was
 
 
 @pytest.mark.slow
@@ -108,6 +116,7 @@ def test_two_rollouts_alive_at_once_keep_their_own_states(scenario, fake_compile
     assert not _adjoint._SPARE
 
 
+@COMPILED_FORWARD
 def test_one_engine_serves_several_path_counts_and_strided_noise(scenario):
     # Compiled loops skip dynamo's guards after one guarded call (Engine.unguarded); calls with
     # another number of paths, and noise that is not contiguous, must still pick the right graph.

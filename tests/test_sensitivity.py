@@ -62,6 +62,14 @@ def smooth_report():
     return sc, S.sensitivity(sc, ex1.paper_gains, SMOOTH)
 
 
+@pytest.fixture(scope="module")
+def short_report():
+    """The same loop and settings over 0.1 s (the pooling below needs no long horizon)."""
+    ex1 = ct.presets.paper_example_1()
+    sc = dataclasses.replace(ex1, command_filter=ct.FirstOrderFilter(tau=0.05))
+    return sc, S.sensitivity(sc, ex1.paper_gains, dataclasses.replace(SMOOTH, t_final=0.1))
+
+
 @pytest.mark.slow
 def test_autodiff_and_central_difference_agree_on_a_smooth_loop(smooth_report):
     # The first-order filter has no sign() switching: every pathwise gradient must match the
@@ -80,14 +88,14 @@ def test_autodiff_and_central_difference_agree_on_a_smooth_loop(smooth_report):
     assert rep.sensitivity["zeta"].metrics["rms_e_late"].estimate == 0.0  # the first-order filter ignores ζ
 
 
-def test_pooled_bias_and_spread_are_result_metrics_on_the_same_noise(smooth_report):
+def test_pooled_bias_and_spread_are_result_metrics_on_the_same_noise(short_report):
     # Group g runs on seed_for(seed, "verify", g): Result.metrics of those runs, pooled over the
     # (equal-sized, all tracked) groups, gives the report's mean_e_late and sd_e_late.
     from tuning.seeds import seed_for
 
-    sc, rep = smooth_report
+    sc, rep = short_report
     assert rep.failed_paths == 0 and rep.group_sizes == (2, 2)
-    per = [ct.simulate(sc, sc.paper_gains, t_final=0.3, n_paths=2, seed=seed_for(3, "verify", g), record_every=None,
+    per = [ct.simulate(sc, sc.paper_gains, t_final=0.1, n_paths=2, seed=seed_for(3, "verify", g), record_every=None,
                        dtype=torch.float64).metrics() for g in range(2)]
     mean = sum(m["mean_e_late"] for m in per) / 2
     ms = sum(m["rms_e_late"] ** 2 for m in per) / 2

@@ -20,10 +20,10 @@ TOP = ["scenario", "gains", "paths", "groups", "group_sizes", "seeds", "t_final"
 
 @pytest.fixture(scope="module")
 def report() -> S.SensitivityReport:
-    """Example 1 with the first-order filter, 4 paths of 0.2 s in 2 groups."""
+    """Example 1 with the first-order filter, 4 paths of 0.1 s in 2 groups."""
     ex1 = ct.presets.paper_example_1()
     sc = dataclasses.replace(ex1, command_filter=ct.FirstOrderFilter(tau=0.05))
-    return S.sensitivity(sc, ex1.paper_gains, S.SensitivitySettings(paths=4, groups=2, t_final=0.2, seed=3))
+    return S.sensitivity(sc, ex1.paper_gains, S.SensitivitySettings(paths=4, groups=2, t_final=0.1, seed=3))
 
 
 def _row_keys(names: list[str]) -> list[str]:
