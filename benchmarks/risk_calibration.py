@@ -217,6 +217,23 @@ def estimators(W: list[float], n: int) -> dict[str, float]:
 GPD_DIVISORS = (25, 20, 15, 10)
 
 
+def pool_checks(records: list[dict], size: int) -> list[dict]:
+    """Consecutive groups of `size` check batches merged into one check of their paths together
+    (the remainder dropped): the counts add up and the kept largest ratios are merged. Each batch
+    keeps its 600 largest W, so the merged list is the pooled batch's exact top n/10 only while no
+    batch has all its kept ratios above the pooled (n/10 + 1)-th largest: checked, a SystemExit if not."""
+    pooled = []
+    for g in range(0, len(records) - size + 1, size):
+        group = records[g:g + size]
+        n = sum(r["n"] for r in group)
+        W = sorted((w for r in group for w in r["W"]), reverse=True)
+        cut = W[min(n // 10, len(W) - 1)]
+        if any(r["W"][-1] > cut for r in group):
+            raise SystemExit(f"--pool {size}: the kept ratios do not reach the pooled top n/10 of batches {g}..{g + size - 1}")
+        pooled.append({"k": sum(r["k"] for r in group), "failed": sum(r["failed"] for r in group), "n": n, "W": W})
+    return pooled
+
+
 def report(ds, truth: dict[str, list[dict]], checks: dict[str, list[dict]],
            sampled: dict[str, list[dict]] | None = None) -> dict:
     rows = {}
@@ -350,7 +367,12 @@ def main(argv: list[str] | None = None) -> dict:
                     "the ledgers): check, truth, is (importance sampling); two processes can split them")
     ap.add_argument("--structures", default="paper,integral",
                     help="whose check and truth batches to simulate (the others are read): paper, integral")
+    ap.add_argument("--pool", type=int, default=None, metavar="G",
+                    help="with --report-only: estimates on G consecutive check batches pooled into one check of G x "
+                         "--check-paths paths, written to results-pool-G.json (no figure)")
     args = ap.parse_args(argv)
+    if args.pool is not None and not (args.report_only and args.pool >= 2):
+        ap.error(f"--pool {args.pool}: give --report-only and a group size of at least 2")
     structures = frozenset(args.structures.split(","))
     if not structures <= STRUCTURES:
         ap.error(f"--structures {args.structures!r}: each must be one of {', '.join(sorted(STRUCTURES))}")
@@ -366,6 +388,9 @@ def main(argv: list[str] | None = None) -> dict:
                      structures=structures)
     sampled = None if args.no_importance_sampling else run_importance_sampling(ds, args.out, args.batches,
                                                                               args.check_paths, simulate="is" in roles)
+    if args.pool:
+        checks = {name: pool_checks(recs, args.pool) for name, recs in checks.items()}
+        sampled = None
     rows = report(ds, truth, checks, sampled)
     for name, r in rows.items():
         t = r["truth"]
@@ -376,6 +401,10 @@ def main(argv: list[str] | None = None) -> dict:
     payload = {"command": "python benchmarks/risk_calibration.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                "truth_paths": args.truth_paths, "check_batches": args.batches, "check_paths": args.check_paths,
                "run_seed": RUN_SEED, "wall_s": time.perf_counter() - t0, "designs": rows}
+    if args.pool:
+        payload["pooled_batches"] = args.pool
+        (args.out / f"results-pool-{args.pool}.json").write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+        return payload
     (args.out / "results.json").write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
     plot(rows, args.out / "calibration.png")
     return payload
