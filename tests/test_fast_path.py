@@ -59,7 +59,7 @@ def test_forward_values_agree(scenario, process_state):
     for name in SUMMARIES:
         torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-10, atol=1e-10, msg=name)
     assert torch.equal(fast.violated, plain.violated) and torch.equal(fast.failed, plain.failed)
-    assert process_state() == before  # compiling left the process as it was
+    assert process_state() == before  # simulate, and its compiling where this test compiles, left the process as it was
 
 
 @pytest.mark.slow
