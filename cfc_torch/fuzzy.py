@@ -105,11 +105,33 @@ class FuzzyBasis:
         """S from the d inputs given as separate, broadcastable tensors (shape: their broadcast).
 
         With e_l = exp(L_l - max L): S = Σ e_l² / (Σ e_l)², N exponentials and no division by
-        zero (the largest e_l is 1). Rule by rule and elementwise, with no stacked rule axis and
-        no reduction over it, so that under torch.compile the whole step fuses into one loop over
-        the paths. S is unchanged when every L_l moves by the same amount, so the shift is
-        detached (its gradient is zero in exact arithmetic; detached, the backward skips it).
+        zero (the largest e_l is 1). S is unchanged when every L_l moves by the same amount, so
+        the shift is detached (its gradient is zero in exact arithmetic; detached, the backward
+        skips it). Two forms of the same sums: under torch.compile rule by rule and elementwise,
+        with no stacked rule axis and no reduction over it, so that the whole step fuses into one
+        loop over the paths; eagerly with the rules stacked (one matrix product for the N·d
+        multiply-adds), since there every tensor operation is a call of its own (paper example 1,
+        8 paths, one thread: an eager forward 16 % faster and an eager gradient 30 % faster than
+        rule by rule, equal to round-off).
         """
+        if torch.compiler.is_compiling():
+            return self._S_by_rule(cols)
+        return self._S_stacked(cols)
+
+    def _S_stacked(self, cols: Sequence[torch.Tensor]) -> torch.Tensor:
+        """`S_cols` with the N logits as one (N, ...) tensor: L = C X / w² - |c_l|² / (2 w²)."""
+        X = torch.stack(torch.broadcast_tensors(*cols))  # (d, ...)
+        rows = self._centre_rows(len(cols))
+        scale = 1.0 / self.width**2
+        centres = torch.tensor(rows, dtype=X.dtype, device=X.device)  # (N, d)
+        offset = torch.tensor([0.5 * scale * sum(v * v for v in row) for row in rows], dtype=X.dtype, device=X.device)
+        L = scale * torch.tensordot(centres, X, dims=1) - offset.reshape(-1, *[1] * (X.dim() - 1))  # (N, ...)
+        e = torch.exp(L - L.amax(0).detach())
+        tot = e.sum(0)
+        return (e * e).sum(0) / (tot * tot)
+
+    def _S_by_rule(self, cols: Sequence[torch.Tensor]) -> torch.Tensor:
+        """`S_cols` rule by rule, elementwise (the form the compiled step fuses)."""
         L = self.logit_rows(cols)
         m = L[0]
         for Ll in L[1:]:

@@ -97,3 +97,25 @@ def test_fuzzy_rejects_bad_parameters():
         ct.FuzzyBasis(centres=[0.0, float("nan")])
     with pytest.raises(ct.ScenarioError, match="centres"):
         ct.FuzzyBasis(centres=[])
+
+
+@pytest.mark.parametrize("basis", [ct.FuzzyBasis(),
+                                   ct.FuzzyBasis(centres=[[-1.0, 0.0, 2.0, 0.5], [0.0, 1.0, -2.0, 0.0],
+                                                          [1.5, -0.5, 0.0, 3.0]], width=0.7)],
+                         ids=["default", "per-input-centres"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_stacked_and_the_rule_by_rule_forms_agree(basis, dtype, gen):
+    # S_cols runs stacked eagerly and rule by rule under torch.compile: the same S and gradients,
+    # with broadcast inputs (a scalar column, as x_d is) and inputs far from every centre.
+    cols = [torch.randn(5, 3, generator=gen, dtype=torch.float64).to(dtype) * s for s in (1.0, 4.0, 60.0)]
+    cols = [c.requires_grad_() for c in cols] + [torch.tensor(0.3, dtype=dtype)]
+    by_rule = basis._S_by_rule(cols)
+    stacked = basis._S_stacked(cols)
+    tol = dict(rtol=1e-12, atol=1e-14) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-6)
+    assert stacked.shape == by_rule.shape == (5, 3) and bool(torch.isfinite(stacked).all())
+    torch.testing.assert_close(stacked, by_rule, **tol)
+    g_rule = torch.autograd.grad(by_rule.sum(), cols[:3])
+    g_stacked = torch.autograd.grad(stacked.sum(), cols[:3])
+    for a, b in zip(g_stacked, g_rule, strict=True):
+        torch.testing.assert_close(a, b, **tol)
+    torch.testing.assert_close(basis.S_cols(cols), stacked, rtol=0, atol=0)  # eagerly S_cols is the stacked form
