@@ -34,7 +34,7 @@ TOML_NAME = re.compile(r"[\w./-]+\.toml\b")
 
 # Pages whose blocks take long as written; their test runs with -m slow.
 SLOW_PAGES = {
-    # The README's one example simulates 256 paths of 10 s eagerly (20-30 s on one core). Its sizes are the
+    # The README's one example simulates 256 paths of 10 s eagerly (14-25 s on one core). Its sizes are the
     # README's to choose; tests/test_readme.py runs the same block shrunk in the fast suite.
     "README.md",
 }
