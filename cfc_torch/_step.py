@@ -110,7 +110,13 @@ class StepConfig:
 
 
 def _all_ok(rows, limit: float | None = None) -> torch.Tensor:
-    """Elementwise: every row finite (or, with ``limit``, |row| <= limit; NaN fails both)."""
+    """Elementwise: every row finite (or, with ``limit``, |row| <= limit; NaN fails both).
+
+    Row by row under torch.compile (the fused step's one loop); eagerly on the rows stacked, one
+    test and one reduction instead of two operations a row (the same booleans)."""
+    if not torch.compiler.is_compiling():
+        X = torch.stack(torch.broadcast_tensors(*rows))
+        return (torch.isfinite(X) if limit is None else X.abs() <= limit).all(0)
     ok = None
     for t in rows:
         good = torch.isfinite(t) if limit is None else (t.abs() <= limit)
