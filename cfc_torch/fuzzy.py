@@ -39,6 +39,7 @@ class FuzzyBasis:
             raise ScenarioError(f"FuzzyBasis.width = {self.width!r}; it must be > 0")
         object.__setattr__(self, "centres", c)
         object.__setattr__(self, "_rows", c.tolist())  # Python floats: constants of the step
+        object.__setattr__(self, "_stacked", {})  # (d, dtype, device) -> the stacked form's constant tensors
 
     @property
     def rules(self) -> int:
@@ -57,15 +58,20 @@ class FuzzyBasis:
 
     def logit_rows(self, cols: Sequence[torch.Tensor]) -> list[torch.Tensor]:
         """The N logits L_l of `log_memberships`, from the d inputs given as separate tensors."""
-        c = self._centre_rows(len(cols))  # Python floats: constants of the step, no tensor op on them
-        scale = 1.0 / self.width**2
+        c, scale, offsets = self._logit_constants(len(cols))  # Python floats: no tensor op on them
         logits = []
-        for row in c:
+        for row, off in zip(c, offsets, strict=True):
             acc = row[0] * cols[0]
             for j in range(1, len(cols)):
                 acc = acc + row[j] * cols[j]
-            logits.append(scale * acc - 0.5 * scale * sum(v * v for v in row))
+            logits.append(scale * acc - off)
         return logits
+
+    def _logit_constants(self, d: int) -> tuple[list[list[float]], float, list[float]]:
+        """The logits' constants for d inputs: the centres as N rows, 1/w² and the N offsets |c_l|²/(2w²)."""
+        rows = self._centre_rows(d)
+        scale = 1.0 / self.width**2
+        return rows, scale, [0.5 * scale * sum(v * v for v in row) for row in rows]
 
     def _centre_rows(self, d: int) -> list[list[float]]:
         """The centres as N rows of d Python floats."""
@@ -121,11 +127,13 @@ class FuzzyBasis:
     def _S_stacked(self, cols: Sequence[torch.Tensor]) -> torch.Tensor:
         """`S_cols` with the N logits as one (N, ...) tensor: L = C X / w² - |c_l|² / (2 w²)."""
         X = torch.stack(torch.broadcast_tensors(*cols))  # (d, ...)
-        rows = self._centre_rows(len(cols))
-        scale = 1.0 / self.width**2
-        centres = torch.tensor(rows, dtype=X.dtype, device=X.device)  # (N, d)
-        offset = torch.tensor([0.5 * scale * sum(v * v for v in row) for row in rows], dtype=X.dtype, device=X.device)
-        L = scale * torch.tensordot(centres, X, dims=1) - offset.reshape(-1, *[1] * (X.dim() - 1))  # (N, ...)
+        key = (len(cols), X.dtype, X.device)
+        if key not in self._stacked:  # built once per input count, dtype and device, not every step
+            rows, scale, offsets = self._logit_constants(len(cols))
+            self._stacked[key] = (scale, torch.tensor(rows, dtype=X.dtype, device=X.device),  # (N, d)
+                                  torch.tensor(offsets, dtype=X.dtype, device=X.device))  # (N,)
+        scale, centres, offsets = self._stacked[key]
+        L = scale * torch.tensordot(centres, X, dims=1) - offsets.reshape(-1, *[1] * (X.dim() - 1))  # (N, ...)
         e = torch.exp(L - L.amax(0).detach())
         tot = e.sum(0)
         return (e * e).sum(0) / (tot * tot)
