@@ -167,6 +167,12 @@ class VerificationSettings:
         """Paths of batch j (the last may be short)."""
         return min(self.batch, self.paths - j * self.batch)
 
+    def call_noise(self, batches: range, seeds: list[int]) -> tuple[int, int | tuple[int, ...]]:
+        """(paths, seed) of the simulate call that runs `batches` side by side: their paths together,
+        and their seeds (one int for a single batch, the tuple of one seed per batch otherwise)."""
+        seed = seeds[batches[0]] if len(batches) == 1 else tuple(seeds[j] for j in batches)
+        return sum(self.batch_paths(j) for j in batches), seed
+
     def call(self, j: int) -> range:
         """The batches one simulate call starting at batch j runs: up to batches_per_call full
         batches (a short last batch runs alone)."""
@@ -498,7 +504,7 @@ def _simulate_call(scenario: Scenario, designs: list[Design], active: list[int],
     population per controller structure, every one on the batches' noise, side by side: the
     record of each batch, cut from the call's result, that every rank folds."""
     width = [s.batch_paths(j) for j in batches]
-    seed = seeds[batches[0]] if len(batches) == 1 else tuple(seeds[j] for j in batches)
+    paths, seed = s.call_noise(batches, seeds)
     parts: list[dict[str, Any]] = [{} for _ in batches]
     engine, rerun = "", 0
     for group in structure_groups(designs, active):
@@ -509,12 +515,12 @@ def _simulate_call(scenario: Scenario, designs: list[Design], active: list[int],
             # The infeasibility (if overridden) is reported once, in the report's warnings.
             warnings.simplefilter("ignore", ScenarioWarning)
             if s.screened:
-                res, n64 = simulate_screened(sc, pop, paths=sum(width), seed=seed, t_final=t_final, dt=dt,
+                res, n64 = simulate_screened(sc, pop, paths=paths, seed=seed, t_final=t_final, dt=dt,
                                              margin=s.screen_margin, brownian_bridge=s.brownian_bridge,
                                              compile=s.compile)
                 rerun += n64
             else:
-                res = cfc_torch.simulate(sc, pop, t_final=t_final, dt=dt, n_paths=sum(width), seed=seed, dtype=dtype,
+                res = cfc_torch.simulate(sc, pop, t_final=t_final, dt=dt, n_paths=paths, seed=seed, dtype=dtype,
                                          record_every=None, brownian_bridge=s.brownian_bridge, compile=s.compile)
         for b, start in enumerate(itertools.accumulate([0, *width[:-1]])):
             block = path_block(res, start, width[b])
@@ -656,9 +662,7 @@ def _choose_threads(scenario: Scenario, designs: list[Design], s: VerificationSe
     sc = designs[first[0]].scenario(scenario)
     dtype = torch.float32 if s.screened or s.dtype == "float32" else torch.float64
     horizon = min(float(t_final), 300 * float(dt))
-    call = s.call(0)  # the size of the calls the phase makes
-    paths = sum(s.batch_paths(j) for j in call)
-    seed = seeds[0] if len(call) == 1 else tuple(seeds[j] for j in call)
+    paths, seed = s.call_noise(s.call(0), seeds)  # the size of the calls the phase makes
 
     def run() -> None:
         with torch.no_grad(), warnings.catch_warnings():
